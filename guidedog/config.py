@@ -44,7 +44,9 @@ class RunConfig:
     resume: str = option("", "a run folder or checkpoint file to continue from")
     eval_every: int = option(50_000, "frames between greedy evaluations from the fixed start (0: only at the end)")
     eval_episodes: int = option(10, "episodes per greedy evaluation")
-    time_limit: int = option(600, "macro-steps per episode before a timeout")
+    time_limit: int = option(600, "macro-steps per episode before a timeout (evaluation always uses it)")
+    train_time_limit: int = option(0, "macro-steps per training episode before a timeout (0: time_limit); "
+                                      "shorter episodes mean more (curriculum) starts for the same frames")
     progress: bool = option(True, "show a progress bar")
     media: bool = option(True, "write a GIF of one greedy episode and a trajectory picture at the end")
 

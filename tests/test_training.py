@@ -126,3 +126,34 @@ def test_episode_budget_stops_the_run(tmp_path):
                     eval_episodes=1, progress=False, media=False, run_dir=str(tmp_path))
     assert 3 <= summary["episodes"] < 3 + 4  # stops in the batch that finished the third episode
     assert summary["frames"] < 100_000
+
+
+def test_train_time_limit_shortens_training_episodes_only(tmp_path):
+    summary = train("q", layout="simple", total_frames=64, num_envs=4, time_limit=10, train_time_limit=4,
+                    eval_episodes=1, progress=False, media=False, run_dir=str(tmp_path))
+    steps = {int(r["steps"]) for r in rows(tmp_path / "episodes.csv")}
+    assert steps == {4}  # 16 steps per env: four 4-step training episodes each
+    assert summary["final_greedy_eval"]["steps"] == 10  # evaluation keeps the full time_limit
+    with pytest.raises(ValueError, match="train_time_limit"):
+        train("q", layout="simple", total_frames=8, num_envs=4, train_time_limit=-1, progress=False, media=False,
+              run_dir=str(tmp_path / "bad"))
+
+
+def test_tabular_q_with_replay_updates_online_and_from_replay(tmp_path, monkeypatch):
+    from guidedog.objectives import TabularQLoss
+
+    sizes = []
+    original = TabularQLoss.forward
+
+    def counting(self, td):
+        sizes.append(td.numel())
+        return original(self, td)
+
+    monkeypatch.setattr(TabularQLoss, "forward", counting)
+    train("q", layout="simple", total_frames=40, num_envs=2, time_limit=10, eval_episodes=1, progress=False,
+          media=False, run_dir=str(tmp_path / "online"))
+    assert sizes == [2] * 20  # one update per collected batch of 2 transitions
+    sizes.clear()
+    train("q", layout="simple", total_frames=40, num_envs=2, time_limit=10, eval_episodes=1, progress=False,
+          media=False, run_dir=str(tmp_path / "replay"), replay_size=100, batch_size=8, updates_per_batch=3)
+    assert sizes == [2, 8, 8, 8] * 20  # the fresh batch, then 3 replayed minibatches

@@ -14,7 +14,8 @@ class OffPolicyParts:
     """Parts for the off-policy loop (collect -> replay -> TD updates).
 
     ``replay_size=0`` learns from each collected batch directly, in collection order (online tabular
-    Q-learning); otherwise transitions go to a replay buffer sampled ``updates_per_batch`` times per batch.
+    Q-learning); otherwise transitions go to a replay buffer sampled ``updates_per_batch`` times per batch
+    (after one update on the fresh batch itself when ``online_update``: tabular Q with replay, Dyna-style).
     ``schedules(frames)`` sets time-dependent values (epsilon, learning rate, alpha) and returns them for the
     records; ``exploration.step(n)`` is called with the frames of each batch when present.
     """
@@ -31,6 +32,7 @@ class OffPolicyParts:
     batch_size: int = 256
     updates_per_batch: int = 1
     learning_starts: int = 0
+    online_update: bool = False
     grad_clip: float | None = 10.0
     schedules: Callable[[int], dict] | None = None
     extra_state: dict = field(default_factory=dict)

@@ -22,6 +22,10 @@ class QConfig(NavigationConfig):
     eps_frames: int = option(200_000, "frames over which epsilon anneals linearly")
     heading_bins: int = option(8, "heading bins of the grid state")
     init: float = option(0.0, "initial Q value")
+    replay_size: int = option(0, "0: learn from each collected batch online (eq. 1 as in the thesis); else replay "
+                                 "capacity, the same update applied to replayed transitions too")
+    batch_size: int = option(1024, "replayed transitions per update (replay_size > 0)")
+    updates_per_batch: int = option(1, "replayed updates per collected batch (replay_size > 0)")
 
 
 def transforms(cfg: QConfig, layout) -> list:
@@ -49,7 +53,8 @@ def build(cfg: QConfig, env) -> OffPolicyParts:
     return OffPolicyParts(
         policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
         modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
-        replay_size=0, schedules=schedules,
+        replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
+        online_update=True, schedules=schedules,
     )
 
 

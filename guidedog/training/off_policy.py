@@ -39,9 +39,9 @@ def train_off_policy(run: Run, parts: OffPolicyParts) -> None:
             run.after_collect(batch, schedule)
             metrics: dict = {}
             flat = batch.reshape(-1)
-            if replay is None:
+            if replay is None or parts.online_update:
                 metrics = _gradient_step(parts, flat)
-            else:
+            if replay is not None:
                 replay.extend(flat)
                 if run.frames >= parts.learning_starts:
                     for _ in range(parts.updates_per_batch):

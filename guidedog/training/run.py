@@ -29,10 +29,13 @@ from guidedog.training.evaluation import evaluate
 EVAL_SEED_OFFSET = 10_000  # evaluation pedestrians never share streams with training envs
 
 
-def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool) -> TransformedEnv:
-    """The batched env with the algorithm's transforms; ``curriculum`` enables route starts (training only)."""
+def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
+              training: bool = False) -> TransformedEnv:
+    """The batched env with the algorithm's transforms; ``curriculum`` enables route starts (training only) and
+    ``training`` applies ``train_time_limit`` (evaluation episodes always get the full ``time_limit``)."""
     reset = {"mode": "route", "probability": curriculum_probability(cfg, 0)} if curriculum else None
-    base = make_env(layout, num_envs=num_envs, seed=seed, time_limit=cfg.time_limit, reset=reset)
+    time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
+    base = make_env(layout, num_envs=num_envs, seed=seed, time_limit=time_limit, reset=reset)
     return TransformedEnv(base, Compose(*algorithm.transforms(cfg, layout)))
 
 
@@ -45,6 +48,8 @@ class Run:
         self.cfg, self.algorithm = cfg, algorithm
         if cfg.num_envs < 1 or cfg.total_frames < 1 or cfg.eval_episodes < 1:
             raise ValueError("num_envs, total_frames and eval_episodes must be positive")
+        if cfg.train_time_limit < 0:
+            raise ValueError(f"train_time_limit must be >= 0 (0: time_limit), got {cfg.train_time_limit}")
         self.layout = resolve_layout(cfg.layout)
         self.resume_from = Path(cfg.resume) if cfg.resume else None
         default_dir = Path("runs") / f"{cfg.algorithm}_{self.layout.name}_s{cfg.seed}"
@@ -65,7 +70,7 @@ class Run:
         torch.set_num_threads(1)
         self.route_length = self.layout.shortest_path_length()
         self.curriculum = cfg.curriculum_start > 0 or cfg.curriculum_end > 0
-        self.env = build_env(cfg, algorithm, self.layout, cfg.num_envs, cfg.seed, self.curriculum)
+        self.env = build_env(cfg, algorithm, self.layout, cfg.num_envs, cfg.seed, self.curriculum, training=True)
         self.eval_env = build_env(cfg, algorithm, self.layout, min(cfg.eval_episodes, 16),
                                   cfg.seed + EVAL_SEED_OFFSET, curriculum=False)
         self.logger = make_logger(cfg.logger, self.dir, exp_name="metrics", config=to_dict(cfg))
