@@ -57,6 +57,11 @@ def test_grid_matches_layout_world_to_cell(layout):
     xy = torch.empty(500, 2).uniform_(-6.0, 6.0, generator=torch.Generator().manual_seed(0))
     expected = layout.world_to_cell(xy.double().numpy())
     np.testing.assert_array_equal(grid.cell(xy).numpy(), expected)
+    fine = GridDiscretisation.from_layout(layout, heading_bins=4, subdivisions=2)
+    assert fine.shape == (2 * layout.shape[0], 2 * layout.shape[1]) and fine.num_states == 4 * grid.num_states
+    np.testing.assert_array_equal(fine.cell(xy).numpy() // 2, expected)  # each maze cell splits into 2 x 2
+    with pytest.raises(ValueError, match="subdivisions"):
+        GridDiscretisation.from_layout(layout, subdivisions=0)
 
 
 def test_grid_heading_bins_counter_clockwise_and_centred():

@@ -22,11 +22,13 @@ class NavigationConfig(RunConfig):
     curriculum_frames: int = option(500_000, "frames over which the start curriculum anneals")
 
 
-def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, heading_bins: int = 8) -> list:
+def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, heading_bins: int = 8,
+                   grid_subdivisions: int = 1) -> list:
     """[GridDiscretisation?, reward transform, EpisodeStatistics] for ``cfg``."""
     from guidedog.envs.transforms import EpisodeStatistics, GridDiscretisation, GuideDogReward, ProgressReward
 
-    transforms = [GridDiscretisation.from_layout(layout, heading_bins=heading_bins)] if grid_state else []
+    transforms = ([GridDiscretisation.from_layout(layout, heading_bins=heading_bins, subdivisions=grid_subdivisions)]
+                  if grid_state else [])
     if cfg.reward == "progress":
         transforms.append(ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost,
                                          collision=cfg.collision_reward, fall=cfg.fall_reward, goal=cfg.goal_reward))

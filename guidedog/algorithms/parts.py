@@ -33,6 +33,7 @@ class OffPolicyParts:
     updates_per_batch: int = 1
     learning_starts: int = 0
     online_update: bool = False
+    replay_keys: list | None = None  # store only these keys (sampling cost grows with the keys stored)
     grad_clip: float | None = 10.0
     schedules: Callable[[int], dict] | None = None
     extra_state: dict = field(default_factory=dict)

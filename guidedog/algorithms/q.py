@@ -21,6 +21,7 @@ class QConfig(NavigationConfig):
     eps_end: float = option(0.05, "epsilon after eps_frames")
     eps_frames: int = option(200_000, "frames over which epsilon anneals linearly")
     heading_bins: int = option(8, "heading bins of the grid state")
+    grid_subdivisions: int = option(1, "grid-state cells per maze cell, per side (2: 0.25 m cells)")
     init: float = option(0.0, "initial Q value")
     replay_size: int = option(0, "0: learn from each collected batch online (eq. 1 as in the thesis); else replay "
                                  "capacity, the same update applied to replayed transitions too")
@@ -29,7 +30,8 @@ class QConfig(NavigationConfig):
 
 
 def transforms(cfg: QConfig, layout) -> list:
-    return env_transforms(cfg, layout, grid_state=True, heading_bins=cfg.heading_bins)
+    return env_transforms(cfg, layout, grid_state=True, heading_bins=cfg.heading_bins,
+                          grid_subdivisions=cfg.grid_subdivisions)
 
 
 def build(cfg: QConfig, env) -> OffPolicyParts:
@@ -54,7 +56,7 @@ def build(cfg: QConfig, env) -> OffPolicyParts:
         policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
         modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
         replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
-        online_update=True, schedules=schedules,
+        online_update=True, replay_keys=list(loss.in_keys), schedules=schedules,
     )
 
 

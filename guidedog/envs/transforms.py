@@ -108,9 +108,14 @@ class GridDiscretisation(Transform):
         self.heading_bins = int(heading_bins)
 
     @classmethod
-    def from_layout(cls, layout: Layout, heading_bins: int = 8, **kwargs) -> GridDiscretisation:
-        """The grid of ``layout`` (its shape and cell size)."""
-        return cls(shape=layout.shape, cell_size=layout.cell_size, heading_bins=heading_bins, **kwargs)
+    def from_layout(cls, layout: Layout, heading_bins: int = 8, subdivisions: int = 1, **kwargs) -> GridDiscretisation:
+        """The grid of ``layout`` (its shape and cell size), each cell split ``subdivisions`` times per side (a finer
+        state aliases less: fewer positions share a state whose best action differs)."""
+        if int(subdivisions) != subdivisions or subdivisions < 1:
+            raise ValueError(f"subdivisions must be a positive int, got {subdivisions!r}")
+        rows, cols = layout.shape
+        return cls(shape=(rows * subdivisions, cols * subdivisions), cell_size=layout.cell_size / subdivisions,
+                   heading_bins=heading_bins, **kwargs)
 
     @property
     def num_states(self) -> int:

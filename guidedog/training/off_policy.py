@@ -42,7 +42,7 @@ def train_off_policy(run: Run, parts: OffPolicyParts) -> None:
             if replay is None or parts.online_update:
                 metrics = _gradient_step(parts, flat)
             if replay is not None:
-                replay.extend(flat)
+                replay.extend(flat.select(*parts.replay_keys) if parts.replay_keys else flat)
                 if run.frames >= parts.learning_starts:
                     for _ in range(parts.updates_per_batch):
                         metrics = _gradient_step(parts, replay.sample())
