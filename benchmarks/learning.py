@@ -30,7 +30,7 @@ class LearningConfig:
     algorithms: list[str] = option(["q", "dqn", "ppo"], "registered algorithm names")
     layouts: list[str] = option(["simple", "dynamic"], "layouts")
     seeds: int = option(3, "seeds per algorithm x layout")
-    total_frames: int = option(300_000, "frames per run (the recipes' default for every algorithm)")
+    total_frames: int = option(0, "frames per run; 0: each algorithm's own default (what its recipe trains)")
     workers: int = option(1, "runs at a time (each already uses both cores for physics)")
     eval_episodes: int = option(100, "greedy episodes of the final evaluation")
     out: str = option("runs/learning", "study folder")

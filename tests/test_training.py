@@ -151,7 +151,7 @@ def test_tabular_q_with_replay_updates_online_and_from_replay(tmp_path, monkeypa
 
     monkeypatch.setattr(TabularQLoss, "forward", counting)
     train("q", layout="simple", total_frames=40, num_envs=2, time_limit=10, eval_episodes=1, progress=False,
-          media=False, run_dir=str(tmp_path / "online"))
+          media=False, run_dir=str(tmp_path / "online"), replay_size=0)
     assert sizes == [2] * 20  # one update per collected batch of 2 transitions
     sizes.clear()
     train("q", layout="simple", total_frames=40, num_envs=2, time_limit=10, eval_episodes=1, progress=False,

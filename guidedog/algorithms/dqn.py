@@ -63,6 +63,7 @@ def build(cfg: DQNConfig, env) -> OffPolicyParts:
         modules={"loss": loss, "explore": explore}, frames_per_batch=cfg.frames_per_batch, optimizer=optimizer,
         target_updater=target, exploration=explore, replay_size=cfg.replay_size, batch_size=cfg.batch_size,
         updates_per_batch=cfg.updates_per_batch, learning_starts=cfg.learning_starts, schedules=schedules,
+        replay_keys=list(loss.in_keys),
     )
 
 

@@ -17,27 +17,36 @@ from guidedog.config import option
 
 @dataclass
 class HybridQConfig(NavigationConfig):
-    total_frames: int = option(300_000, "macro-steps to train for")
+    """The table's settings are tabular ``q``'s tuned defaults, so a comparison changes only the residual."""
+
+    total_frames: int = option(150_000, "macro-steps to train for")
+    step_cost: float = option(0.1, "progress scheme: cost per macro-step")
+    progress_scale: float = option(2.0, "progress reward per metre of geodesic distance gained")
+    curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
+    curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
+    curriculum_frames: int = option(120_000, "frames over which the start curriculum anneals")
+    eval_every: int = option(10_000, "frames between greedy evaluations (the best one is kept in best.pt)")
     gamma: float = option(0.99, "discount")
     alpha: float = option(0.2, "Q-table step size at frame 0")
-    alpha_end: float = option(0.05, "table step size after alpha_frames")
-    alpha_frames: int = option(400_000, "frames over which alpha anneals linearly")
+    alpha_end: float = option(0.02, "table step size after alpha_frames")
+    alpha_frames: int = option(100_000, "frames over which alpha anneals linearly")
     eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0")
     eps_end: float = option(0.05, "epsilon after eps_frames")
-    eps_frames: int = option(200_000, "frames over which epsilon anneals linearly")
-    heading_bins: int = option(8, "heading bins of the grid state")
+    eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
+    heading_bins: int = option(16, "heading bins of the grid state")
     init: float = option(0.0, "initial table value (added to the A* prior when astar_init)")
-    astar_init: bool = option(True, "initialise the table with -astar_scale * A* distance (m) of the state's cell")
+    astar_init: bool = option(False, "initialise the table with -astar_scale * A* distance (m) of the state's cell")
     astar_scale: float = option(1.0, "A* prior per metre of geodesic distance to the goal")
     hidden: tuple[int, ...] = option((64, 64), "residual MLP hidden sizes (its last layer starts at zero)")
     lr: float = option(5e-4, "Adam learning rate of the residual")
     loss: str = option("huber", "residual loss: huber | mse")
     target_tau: float = option(0.005, "Polyak rate of the residual's target copy per update (0: bootstrap from the "
                                       "online residual)")
-    replay_size: int = option(0, "0: learn from each collected batch online, like tabular Q; else replay capacity")
-    batch_size: int = option(256, "replay minibatch (replay_size > 0)")
+    replay_size: int = option(100_000, "0: learn from each collected batch online, like the thesis's tabular Q; "
+                                       "else replay capacity (the fresh batch is learnt from too)")
+    batch_size: int = option(1024, "replay minibatch (replay_size > 0)")
     frames_per_batch: int = option(0, "frames collected between updates (all envs together); 0: num_envs")
-    updates_per_batch: int = option(1, "updates per collected batch (replay_size > 0)")
+    updates_per_batch: int = option(4, "updates per collected batch (replay_size > 0)")
     learning_starts: int = option(0, "random-action frames before learning (replay_size > 0)")
 
 
@@ -97,6 +106,7 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
         replay_size=cfg.replay_size, batch_size=cfg.batch_size,
         updates_per_batch=1 if online else cfg.updates_per_batch,
         learning_starts=0 if online else cfg.learning_starts, schedules=schedules,
+        online_update=not online, replay_keys=list(loss.in_keys),  # with replay: the fresh batch, then replayed ones
     )
 
 

@@ -12,21 +12,32 @@ from guidedog.config import option
 
 @dataclass
 class QConfig(NavigationConfig):
-    total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)")
+    """Defaults tuned on `simple` (docs/results.md): what mattered was a small late step size (a greedy table
+    policy stalls on WAIT wherever one noisy update pushed the better action below it), a step cost large next
+    to the collision penalty, finer heading bins than one turn macro, the start curriculum and replay."""
+
+    total_frames: int = option(150_000, "macro-steps to train for (about 5 minutes on 2 cores)")
+    step_cost: float = option(0.1, "progress scheme: cost per macro-step (waiting forever must cost more than a "
+                                   "collision)")
+    progress_scale: float = option(2.0, "progress reward per metre of geodesic distance gained")
+    curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
+    curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
+    curriculum_frames: int = option(120_000, "frames over which the start curriculum anneals")
+    eval_every: int = option(10_000, "frames between greedy evaluations (the best one is kept in best.pt)")
     gamma: float = option(0.99, "discount")
     alpha: float = option(0.2, "Q-table step size at frame 0")
-    alpha_end: float = option(0.05, "step size after alpha_frames")
-    alpha_frames: int = option(400_000, "frames over which alpha anneals linearly")
+    alpha_end: float = option(0.02, "step size after alpha_frames")
+    alpha_frames: int = option(100_000, "frames over which alpha anneals linearly")
     eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0")
     eps_end: float = option(0.05, "epsilon after eps_frames")
-    eps_frames: int = option(200_000, "frames over which epsilon anneals linearly")
-    heading_bins: int = option(8, "heading bins of the grid state")
+    eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
+    heading_bins: int = option(16, "heading bins of the grid state (16: every turn macro, 27 deg, changes bin)")
     grid_subdivisions: int = option(1, "grid-state cells per maze cell, per side (2: 0.25 m cells)")
     init: float = option(0.0, "initial Q value")
-    replay_size: int = option(0, "0: learn from each collected batch online (eq. 1 as in the thesis); else replay "
-                                 "capacity, the same update applied to replayed transitions too")
+    replay_size: int = option(100_000, "0: learn from each collected batch online only (eq. 1 as in the thesis); "
+                                       "else replay capacity: the same update also on replayed transitions")
     batch_size: int = option(1024, "replayed transitions per update (replay_size > 0)")
-    updates_per_batch: int = option(1, "replayed updates per collected batch (replay_size > 0)")
+    updates_per_batch: int = option(4, "replayed updates per collected batch (replay_size > 0)")
 
 
 def transforms(cfg: QConfig, layout) -> list:
