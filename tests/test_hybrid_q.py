@@ -14,7 +14,7 @@ from torchrl.modules import EGreedyModule, QValueModule
 from guidedog.algorithms import available
 from guidedog.envs import resolve_layout
 from guidedog.envs.transforms import GridDiscretisation
-from guidedog.modules.hybrid_q import HybridQ, distance_prior
+from guidedog.modules.hybrid_q import BoundedResidual, HybridQ, distance_prior
 from guidedog.objectives.hybrid_q import HybridQLoss, TargetUpdater
 from guidedog.training import train_from_cli
 
@@ -87,12 +87,27 @@ def test_one_call_moves_the_table_by_alpha_delta_and_grads_only_the_residual():
         assert torch.allclose(t, o + 0.1 * (w - o), atol=1e-6)
 
 
-@pytest.mark.parametrize("target_tau", [0.05, None])
-def test_converges_to_q_star_on_a_chain(target_tau):
+def test_bounded_residual_starts_at_zero_and_never_exceeds_its_bound():
+    q = HybridQ(num_states=3, observation_size=5, num_actions=2, hidden=(8,), residual_bound=0.5)
+    assert isinstance(q.residual, BoundedResidual)
+    obs = torch.randn(64, 5) * 100
+    assert torch.equal(q.residual(obs), torch.zeros(64, 2))  # zero-initialised: plain tabular Q at frame 0
+    for p in q.residual.parameters():
+        torch.nn.init.normal_(p, std=10.0)
+    out = q.residual(obs)
+    assert out.abs().max() <= 0.5 and out.abs().max() > 0.4  # saturates at the bound, not beyond
+    small = torch.linspace(-1e-3, 1e-3, 7)
+    assert torch.allclose(BoundedResidual(torch.nn.Identity(), 2.0)(small), small, atol=1e-9)  # identity near 0
+    with pytest.raises(ValueError, match="bound"):
+        BoundedResidual(torch.nn.Identity(), 0.0)
+
+
+@pytest.mark.parametrize(("target_tau", "bound"), [(0.05, 0.0), (None, 0.0), (0.05, 3.0)])
+def test_converges_to_q_star_on_a_chain(target_tau, bound):
     torch.manual_seed(0)
     gamma = 0.9
     env = ChainEnv(num_envs=16)
-    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,))
+    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=bound)
     loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=target_tau)
     optimizer = torch.optim.Adam(q.residual.parameters(), lr=1e-3)
     td = env.reset()

@@ -12,7 +12,16 @@ from guidedog.config import option
 
 @dataclass
 class DQNConfig(NavigationConfig):
+    """Reward and curriculum as tabular ``q``'s tuned defaults: a greedy argmax policy stalls on WAIT unless
+    waiting forever costs far more than a collision (docs/results.md)."""
+
     total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)")
+    step_cost: float = option(0.1, "progress scheme: cost per macro-step")
+    progress_scale: float = option(2.0, "progress reward per metre of geodesic distance gained")
+    curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
+    curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
+    curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")
+    eval_every: int = option(25_000, "frames between greedy evaluations (the best one is kept in best.pt)")
     gamma: float = option(0.99, "discount")
     lr: float = option(5e-4, "Adam learning rate")
     hidden: tuple[int, ...] = option((256, 256), "Q-network hidden sizes; the thesis-sized net is (256, 512, 256)")
@@ -24,7 +33,7 @@ class DQNConfig(NavigationConfig):
     target_update: int = option(2_000, "frames between hard target-network updates")
     eps_init: float = option(1.0, "epsilon at frame 0")
     eps_end: float = option(0.05, "epsilon after eps_frames")
-    eps_frames: int = option(210_000, "frames over which epsilon anneals linearly")
+    eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
     loss: str = option("huber", "huber | mse")
     double_dqn: bool = option(True, "double DQN target")
 

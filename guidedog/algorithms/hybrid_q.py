@@ -38,6 +38,8 @@ class HybridQConfig(NavigationConfig):
     astar_init: bool = option(False, "initialise the table with -astar_scale * A* distance (m) of the state's cell")
     astar_scale: float = option(1.0, "A* prior per metre of geodesic distance to the goal")
     hidden: tuple[int, ...] = option((64, 64), "residual MLP hidden sizes (its last layer starts at zero)")
+    residual_bound: float = option(1.0, "the residual is bound * tanh(mlp / bound), so the table carries the "
+                                        "value (0: unbounded)")
     lr: float = option(5e-4, "Adam learning rate of the residual")
     loss: str = option("huber", "residual loss: huber | mse")
     target_tau: float = option(0.005, "Polyak rate of the residual's target copy per update (0: bootstrap from the "
@@ -80,7 +82,8 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
     num_states = int(env.observation_spec["state"].space.n)
     obs_size = int(env.observation_spec["observation"].shape[-1])
     num_actions = int(env.action_spec.n)
-    qnet = HybridQ(num_states, obs_size, num_actions, hidden=tuple(cfg.hidden), init=cfg.init)
+    qnet = HybridQ(num_states, obs_size, num_actions, hidden=tuple(cfg.hidden), init=cfg.init,
+                   residual_bound=cfg.residual_bound)
     if cfg.astar_init:
         prior = distance_prior(resolve_layout(cfg.layout), grid_of(env), scale=cfg.astar_scale)
         qnet.init_table_from(prior + cfg.init)

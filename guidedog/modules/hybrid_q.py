@@ -20,19 +20,39 @@ from torchrl.modules import MLP
 
 from guidedog.modules.qtable import QTable
 
-__all__ = ["HybridQ", "distance_prior", "make_residual"]
+__all__ = ["BoundedResidual", "HybridQ", "distance_prior", "make_residual"]
+
+
+class BoundedResidual(nn.Module):
+    """``bound * tanh(net(x) / bound)``: the identity near zero, never beyond ``+-bound``.
+
+    Why: table and network chase the same TD target, and an unbounded network, which generalises across
+    states, soon carries the whole value (measured: |residual| about 9 against Q about 10), which makes the agent
+    a DQN with a table attached. Bounded, the table must carry the value and the network can only correct it
+    locally by up to ``bound``, which is enough to flip WAIT against FORWARD where a pedestrian is ahead.
+    """
+
+    def __init__(self, net: nn.Module, bound: float):
+        super().__init__()
+        if not bound > 0:
+            raise ValueError(f"bound must be > 0, got {bound}")
+        self.net, self.bound = net, float(bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.bound * torch.tanh(self.net(x) / self.bound)
 
 
 def make_residual(observation_size: int, num_actions: int, hidden: Sequence[int] = (64, 64),
-                  activation: type[nn.Module] = nn.ReLU) -> nn.Module:
-    """An MLP ``observation_size -> hidden... -> num_actions`` whose last layer (weight and bias) is zero."""
+                  activation: type[nn.Module] = nn.ReLU, bound: float = 0.0) -> nn.Module:
+    """An MLP ``observation_size -> hidden... -> num_actions`` whose last layer (weight and bias) is zero, wrapped
+    in :class:`BoundedResidual` when ``bound > 0``."""
     mlp = MLP(in_features=int(observation_size), out_features=int(num_actions), num_cells=list(hidden),
               activation_class=activation)
     last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
     with torch.no_grad():
         last.weight.zero_()
         last.bias.zero_()
-    return mlp
+    return BoundedResidual(mlp, bound) if bound > 0 else mlp
 
 
 class HybridQ(TensorDictModuleBase):
@@ -53,13 +73,15 @@ class HybridQ(TensorDictModuleBase):
         hidden: Sequence[int] = (64, 64),
         init: float = 0.0,
         residual: nn.Module | None = None,
+        residual_bound: float = 0.0,
         state_key: NestedKey = "state",
         observation_key: NestedKey = "observation",
         out_key: NestedKey = "action_value",
     ):
         super().__init__()
         self.qtable = QTable(num_states, num_actions, init=init, in_key=state_key, out_key=out_key)
-        self.residual = residual if residual is not None else make_residual(observation_size, num_actions, hidden)
+        self.residual = residual if residual is not None else make_residual(observation_size, num_actions, hidden,
+                                                                              bound=residual_bound)
         self.in_keys = [state_key, observation_key]
         self.out_keys = [out_key]
 
