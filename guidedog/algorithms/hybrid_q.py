@@ -38,7 +38,9 @@ class HybridQConfig(NavigationConfig):
     astar_init: bool = option(False, "initialise the table with -astar_scale * A* distance (m) of the state's cell")
     astar_scale: float = option(1.0, "A* prior per metre of geodesic distance to the goal")
     hidden: tuple[int, ...] = option((64, 64), "residual MLP hidden sizes (its last layer starts at zero)")
-    residual_bound: float = option(1.0, "the residual is bound * tanh(mlp / bound), so the table carries the "
+    residual_starts: int = option(60_000, "frames before the residual learns (until then: tabular q exactly, so "
+                                          "the network, which generalises, cannot steer early exploration)")
+    residual_bound: float = option(0.3, "the residual is bound * tanh(mlp / bound), so the table carries the "
                                         "value (0: unbounded)")
     lr: float = option(5e-4, "Adam learning rate of the residual")
     loss: str = option("huber", "residual loss: huber | mse")
@@ -96,6 +98,7 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
 
     def schedules(frames: int) -> dict:
         loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)
+        loss.residual_weight = 1.0 if frames >= cfg.residual_starts else 0.0
         return {"epsilon": float(explore.eps), "lr": cfg.lr, "alpha": loss.alpha}
 
     modules = {"qtable": qnet.qtable, "residual": qnet.residual, "explore": explore}

@@ -67,7 +67,8 @@ class HybridQLoss(LossModule):
     ``target_tau``: Polyak rate of the residual's target copy, applied by :meth:`update_target` (call it after each
     optimiser step; the off-policy loop does through ``target_updater.step()``); 1 is a hard copy every update,
     ``None`` uses the online residual in the target. ``alpha``, ``gamma`` are plain attributes (schedules assign
-    them between calls). ``loss_function`` is ``"huber"`` (smooth L1) or ``"mse"``.
+    them between calls). ``loss_function`` is ``"huber"`` (smooth L1) or ``"mse"``. ``residual_weight`` scales
+    ``loss_residual`` (0 leaves the network where it is, e.g. until the table has learnt the maze).
     """
 
     @dataclass
@@ -100,6 +101,7 @@ class HybridQLoss(LossModule):
         self.target_tau = target_tau
         self.loss_function = loss_function
         self.duplicates = duplicates
+        self.residual_weight = 1.0
         if target_tau is None:
             self.target_residual = None
         else:
@@ -173,7 +175,7 @@ class HybridQLoss(LossModule):
         else:
             loss = error.pow(2).mean()
         return TensorDict(
-            {"loss_residual": loss, "loss_td": delta.pow(2).mean(), "td_error_abs_mean": delta.abs().mean(),
+            {"loss_residual": loss * self.residual_weight, "loss_td": delta.pow(2).mean(), "td_error_abs_mean": delta.abs().mean(),
              "residual_abs_mean": residual_sa.detach().abs().mean()},
             batch_size=[],
         )
