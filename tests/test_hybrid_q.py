@@ -85,6 +85,13 @@ def test_one_call_moves_the_table_by_alpha_delta_and_grads_only_the_residual():
     TargetUpdater(loss).step()
     for t, o, w in zip(loss.target_residual.parameters(), old, online):
         assert torch.allclose(t, o + 0.1 * (w - o), atol=1e-6)
+    # residual_weight 0 (before residual_starts): the table still learns, the network gets no gradient
+    q.residual.zero_grad()
+    loss.residual_weight = 0.0
+    table_before = q.table.clone()
+    loss(td)["loss_residual"].backward()
+    assert not torch.equal(q.table, table_before)
+    assert all(p.grad.abs().sum() == 0 for p in q.residual.parameters())
 
 
 def test_bounded_residual_starts_at_zero_and_never_exceeds_its_bound():

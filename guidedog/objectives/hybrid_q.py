@@ -175,8 +175,8 @@ class HybridQLoss(LossModule):
         else:
             loss = error.pow(2).mean()
         return TensorDict(
-            {"loss_residual": loss * self.residual_weight, "loss_td": delta.pow(2).mean(), "td_error_abs_mean": delta.abs().mean(),
-             "residual_abs_mean": residual_sa.detach().abs().mean()},
+            {"loss_residual": loss * self.residual_weight, "loss_td": delta.pow(2).mean(),
+             "td_error_abs_mean": delta.abs().mean(), "residual_abs_mean": residual_sa.detach().abs().mean()},
             batch_size=[],
         )
 
