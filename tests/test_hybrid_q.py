@@ -149,6 +149,13 @@ def test_astar_prior_orders_states_by_distance():
     assert values[-1] == pytest.approx(-2.0 * distance[far].item() * layout.cell_size)
     q = HybridQ(grid.num_states, observation_size=OBS).init_table_from(prior)
     assert torch.equal(q.table[:, 0], prior) and torch.equal(q.table[:, 3], prior)
+    # a grid that splits each maze cell 2 x 2: every sub-cell gets its maze cell's distance
+    fine = GridDiscretisation.from_layout(layout, heading_bins=4, subdivisions=2)
+    fine_prior = distance_prior(layout, fine, scale=2.0)
+    sub = fine.encode(torch.tensor([2 * far[0] + 1, 2 * far[1]]), torch.tensor([1]))
+    assert fine_prior.shape == (fine.num_states,) and fine_prior[sub].item() == pytest.approx(values[-1])
+    with pytest.raises(ValueError, match="split evenly"):
+        distance_prior(layout, GridDiscretisation(shape=(7, 7), heading_bins=4))
 
 
 def load_recipe(name):

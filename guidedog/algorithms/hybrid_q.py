@@ -9,31 +9,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
+from guidedog.algorithms.common import linear
 from guidedog.algorithms.parts import OffPolicyParts
+from guidedog.algorithms.q import QConfig
+from guidedog.algorithms.q import transforms as q_transforms
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
 
 
 @dataclass
-class HybridQConfig(NavigationConfig):
-    """The table's settings are tabular ``q``'s tuned defaults, so a comparison changes only the residual."""
+class HybridQConfig(QConfig):
+    """Tabular ``q``'s config (its tuned defaults, so a comparison changes only the residual) plus the residual's."""
 
-    total_frames: int = option(150_000, "macro-steps to train for")
-    step_cost: float = option(0.1, "progress scheme: cost per macro-step")
-    progress_scale: float = option(2.0, "progress reward per metre of geodesic distance gained")
-    curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
-    curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
-    curriculum_frames: int = option(120_000, "frames over which the start curriculum anneals")
-    eval_every: int = option(10_000, "frames between greedy evaluations (the best one is kept in best.pt)")
-    gamma: float = option(0.99, "discount")
-    alpha: float = option(0.2, "Q-table step size at frame 0")
-    alpha_end: float = option(0.02, "table step size after alpha_frames")
-    alpha_frames: int = option(100_000, "frames over which alpha anneals linearly")
-    eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0")
-    eps_end: float = option(0.05, "epsilon after eps_frames")
-    eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
-    heading_bins: int = option(16, "heading bins of the grid state")
     init: float = option(0.0, "initial table value (added to the A* prior when astar_init)")
     astar_init: bool = option(False, "initialise the table with -astar_scale * A* distance (m) of the state's cell")
     astar_scale: float = option(1.0, "A* prior per metre of geodesic distance to the goal")
@@ -46,16 +33,11 @@ class HybridQConfig(NavigationConfig):
     loss: str = option("huber", "residual loss: huber | mse")
     target_tau: float = option(0.005, "Polyak rate of the residual's target copy per update (0: bootstrap from the "
                                       "online residual)")
-    replay_size: int = option(100_000, "0: learn from each collected batch online, like the thesis's tabular Q; "
-                                       "else replay capacity (the fresh batch is learnt from too)")
-    batch_size: int = option(1024, "replay minibatch (replay_size > 0)")
     frames_per_batch: int = option(0, "frames collected between updates (all envs together); 0: num_envs")
-    updates_per_batch: int = option(4, "updates per collected batch (replay_size > 0)")
     learning_starts: int = option(0, "random-action frames before learning (replay_size > 0)")
 
 
-def transforms(cfg: HybridQConfig, layout) -> list:
-    return env_transforms(cfg, layout, grid_state=True, heading_bins=cfg.heading_bins)
+transforms = q_transforms  # the same grid state, reward and statistics as tabular q
 
 
 def grid_of(env):
@@ -112,7 +94,7 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
         replay_size=cfg.replay_size, batch_size=cfg.batch_size,
         updates_per_batch=1 if online else cfg.updates_per_batch,
         learning_starts=0 if online else cfg.learning_starts, schedules=schedules,
-        online_update=not online, replay_keys=list(loss.in_keys),  # with replay: the fresh batch, then replayed ones
+        online_update=True, replay_keys=list(loss.in_keys),  # with replay: the fresh batch, then replayed ones
     )
 
 

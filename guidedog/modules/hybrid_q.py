@@ -132,6 +132,9 @@ def distance_prior(layout, grid, scale: float = 1.0) -> torch.Tensor:
     distance = np.asarray(layout.distance_map, dtype=np.float64)
     finite = np.isfinite(distance)
     distance = np.where(finite, distance, distance[finite].max() if finite.any() else 0.0) * layout.cell_size
+    factor = grid.shape[0] // layout.shape[0]  # a grid may split each maze cell (GridDiscretisation subdivisions)
+    if grid.shape != (layout.shape[0] * factor, layout.shape[1] * factor):
+        raise ValueError(f"grid shape {grid.shape} is not the layout's {layout.shape} split evenly")
     cell, _ = grid.decode(torch.arange(grid.num_states))
-    metres = torch.as_tensor(distance)[cell[..., 0], cell[..., 1]]
+    metres = torch.as_tensor(distance)[cell[..., 0] // factor, cell[..., 1] // factor]
     return (-float(scale) * metres).to(torch.float32)
