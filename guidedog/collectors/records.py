@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["COLUMNS", "EpisodeRecorder", "RecordsError", "as_columns", "read_records", "spl"]
+__all__ = ["COLUMNS", "EpisodeRecorder", "RecordsError", "as_columns", "read_records", "shortest_route", "spl"]
 
 STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance",
          "start_distance")
@@ -37,6 +37,13 @@ _INT_COLUMNS = frozenset({"seed", "episode", "frames", "steps", "collisions", "f
 
 class RecordsError(ValueError):
     """An episode-records file that cannot be appended to safely (e.g. written with other columns)."""
+
+
+def shortest_route(start_distance, route_length: float):
+    """The route SPL divides by: the episode's own start distance when known (curriculum starts), else the fixed
+    start's A* route. Element-wise for arrays, a 0-d array for scalars."""
+    start = np.asarray(start_distance, dtype=float)
+    return np.where(np.isfinite(start) & (start > 0), start, route_length)
 
 
 def spl(reached_goal: float, path_length: float, route_length: float) -> float:
@@ -173,9 +180,7 @@ class EpisodeRecorder:
         for name in STATS:
             value = float(stats[name])
             row[name] = _as_int(value) if name in _INT_COLUMNS else value
-        # the episode's own shortest route when known (curriculum starts), else the fixed start's A* route
-        start = float(stats["start_distance"])
-        route = start if math.isfinite(start) and start > 0 else self.route_length
+        route = float(shortest_route(float(stats["start_distance"]), self.route_length))
         row["spl"] = spl(stats["reached_goal"], stats["path_length"], route)
         row.update(extras)
         return {name: row[name] for name in COLUMNS}

@@ -6,6 +6,8 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from guidedog.collectors.records import shortest_route
+
 EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length",
                 "min_clearance", "start_distance")
 
@@ -43,8 +45,7 @@ def summarise(results: list[dict], route_length: float) -> dict:
         return {"episodes": 0}
     arr = {k: np.array([r[k] for r in results]) for k in EPISODE_KEYS}
     success = arr["reached_goal"] > 0.5
-    shortest = np.where(np.isfinite(arr["start_distance"]) & (arr["start_distance"] > 0), arr["start_distance"],
-                        route_length)
+    shortest = shortest_route(arr["start_distance"], route_length)
     spl = success * shortest / np.maximum(shortest, arr["path_length"])
     return {
         "episodes": len(results),
