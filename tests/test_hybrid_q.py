@@ -14,7 +14,9 @@ from torchrl.modules import EGreedyModule, QValueModule
 from guidedog.algorithms import available
 from guidedog.envs import resolve_layout
 from guidedog.envs.transforms import GridDiscretisation
-from guidedog.modules.hybrid_q import BoundedResidual, HybridQ, distance_prior
+from guidedog.modules import QTable
+from guidedog.modules.hybrid_q import BoundedResidual, HybridQ, SelectFeatures, distance_prior, make_residual
+from guidedog.objectives import TabularQLoss
 from guidedog.objectives.hybrid_q import HybridQLoss, TargetUpdater
 from guidedog.training import train_from_cli
 
@@ -132,6 +134,69 @@ def test_converges_to_q_star_on_a_chain(target_tau, bound):
     assert out["residual_abs_mean"] > 0  # the network took part
 
 
+def test_decoupled_table_is_tabular_q_and_the_residual_fits_what_it_leaves():
+    torch.manual_seed(0)
+    q = HybridQ(num_states=4, observation_size=OBS, num_actions=2, hidden=(8,))
+    init = torch.tensor([[0.5, -1.0], [2.0, 1.0], [0.0, 3.0], [0.0, 0.0]])
+    q.init_table_from(init)
+    with torch.no_grad():
+        for p in q.residual.parameters():
+            p.normal_(0.0, 0.3)
+    reference = QTable(4, 2)
+    reference.init_from(init)
+    td = batch(states=[0, 1, 0], actions=[1, 0, 1], rewards=[1.0, -0.5, 0.2], next_states=[2, 3, 1],
+               terminated=[False, True, False])
+    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=None, coupling="decoupled")
+    with torch.no_grad():
+        y = torch.tensor([1.0, -0.5, 0.2]) + 0.9 * torch.tensor([1.0, 0.0, 1.0]) * init[[2, 3, 1]].max(-1).values
+        wanted = y - init[[0, 1, 0], [1, 0, 1]]  # what the table leaves over
+        f = q.residual(td["observation"])[[0, 1, 2], [1, 0, 1]]
+    out = loss(td)
+    TabularQLoss(reference, gamma=0.9, alpha=0.5)(td)
+    assert torch.allclose(q.table, reference.table, atol=1e-6)  # the residual does not touch the table's update
+    assert out["loss_residual"].item() == pytest.approx(torch.nn.functional.smooth_l1_loss(f, wanted).item(), abs=1e-6)
+    with pytest.raises(ValueError, match="coupling"):
+        HybridQLoss(q, coupling="both")
+
+
+def test_decoupled_on_a_chain_reaches_q_star_with_a_residual_near_zero():
+    torch.manual_seed(0)
+    gamma = 0.9
+    env = ChainEnv(num_envs=16)
+    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=0.3)
+    loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=None, coupling="decoupled")
+    optimizer = torch.optim.Adam(q.residual.parameters(), lr=1e-3)
+    td = env.reset()
+    for _ in range(400):
+        td = env.rand_action(td)
+        transitions, td = env.step_and_maybe_reset(td)
+        out = loss(transitions)
+        optimizer.zero_grad()
+        out["loss_residual"].backward()
+        optimizer.step()
+    assert torch.allclose(q.table[:GOAL], q_star(gamma)[:GOAL], atol=1e-3)  # the table alone is Q*
+    states = torch.arange(GOAL)
+    residual = q.residual(chain_observation(states))
+    assert residual.abs().max() < 0.05  # deterministic: nothing is left for the residual to explain
+
+
+def test_residual_on_local_features_ignores_the_others():
+    torch.manual_seed(0)
+    net = make_residual(10, 3, hidden=(8,), bound=0.5, features=[4, 5, 6, 7, 8, 9])
+    for p in net.parameters():
+        torch.nn.init.normal_(p)
+    x = torch.randn(5, 10)
+    moved = x.clone()
+    moved[:, :4] += 3.0  # the place features (GPS, heading, ...)
+    assert torch.equal(net(x), net(moved))
+    moved[:, 6] += 3.0
+    assert not torch.equal(net(x), net(moved))
+    with pytest.raises(ValueError, match="outside"):
+        make_residual(10, 3, features=[2, 12])
+    with pytest.raises(ValueError, match="non-empty"):
+        SelectFeatures([])
+
+
 def test_astar_prior_orders_states_by_distance():
     layout = resolve_layout("dynamic")
     grid = GridDiscretisation.from_layout(layout, heading_bins=4)
@@ -175,10 +240,23 @@ def test_recipe_runs_end_to_end(name, tmp_path):
     for item in ("config.json", "episodes.csv", "evaluations.csv", "summary.json", "checkpoints/last.pt"):
         assert (tmp_path / item).exists(), item
     state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
-    assert {"qtable", "residual", "residual_target", "explore"} <= set(state["modules"])
-    assert state["modules"]["qtable"]["table"].min() < 0  # the A* prior (on by default) is in the table
+    assert {"qtable", "residual", "explore"} <= set(state["modules"])
+    assert state["modules"]["qtable"]["table"].abs().sum() > 0  # the table learnt
     assert 0.0 <= summary["final_greedy_eval"]["success_rate"] <= 1.0
 
 
 def test_registered():
     assert "hybrid_q" in available()
+
+
+def test_local_features_are_the_flat_observation_less_gps_heading_and_goal_vector():
+    from guidedog.algorithms import get_algorithm
+    from guidedog.algorithms.hybrid_q import HybridQConfig, local_features
+    from guidedog.training.run import build_env
+
+    cfg = HybridQConfig(layout="simple", num_envs=1)
+    env = build_env(cfg, get_algorithm("hybrid_q"), resolve_layout("simple"), 1, 0, curriculum=False)
+    spec = env.observation_spec
+    place = sum(spec[k].shape[-1] for k in ("gps", "heading", "goal_vector"))
+    assert local_features(env) == list(range(place, spec["observation"].shape[-1]))
+    env.close()

@@ -29,6 +29,10 @@ class HybridQConfig(QConfig):
                                           "the network, which generalises, cannot steer early exploration)")
     residual_bound: float = option(0.3, "the residual is bound * tanh(mlp / bound), so the table carries the "
                                         "value (0: unbounded)")
+    coupling: str = option("decoupled", "joint: table and residual both fit the hybrid TD error; decoupled: the "
+                                        "table is tabular q, the residual fits y - table (objectives/hybrid_q.py)")
+    residual_inputs: str = option("local", "what the residual reads: local (LiDAR, velocity, gyro, upright, "
+                                           "collision bit) | all (also GPS, heading, goal vector)")
     lr: float = option(5e-4, "Adam learning rate of the residual")
     loss: str = option("huber", "residual loss: huber | mse")
     target_tau: float = option(0.005, "Polyak rate of the residual's target copy per update (0: bootstrap from the "
@@ -38,6 +42,25 @@ class HybridQConfig(QConfig):
 
 
 transforms = q_transforms  # the same grid state, reward and statistics as tabular q
+
+PLACE_FEATURES = ("gps", "heading", "goal_vector")  # what the grid state already encodes
+
+
+def local_features(env) -> list[int]:
+    """Indices of the flat observation outside :data:`PLACE_FEATURES` (its layout: the simulator's FLAT_LAYOUT)."""
+    from guidedog.envs.simulator import FLAT_LAYOUT
+
+    spec = env.observation_spec
+    indices, offset = [], 0
+    for key, _ in FLAT_LAYOUT:
+        size = int(spec[key].shape[-1]) if spec[key].shape[spec.ndim:] else 1
+        if key not in PLACE_FEATURES:
+            indices.extend(range(offset, offset + size))
+        offset += size
+    total = int(spec["observation"].shape[-1])
+    if offset != total:
+        raise ValueError(f"the flat observation has {total} entries but FLAT_LAYOUT adds up to {offset}")
+    return indices
 
 
 def grid_of(env):
@@ -61,21 +84,27 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
     from guidedog.modules.hybrid_q import HybridQ, distance_prior
     from guidedog.objectives.hybrid_q import HybridQLoss, TargetUpdater
 
+    if cfg.residual_inputs not in ("local", "all"):
+        raise ValueError(f"residual_inputs must be 'local' or 'all', got {cfg.residual_inputs!r}")
+    if cfg.coupling not in ("joint", "decoupled"):
+        raise ValueError(f"coupling must be 'joint' or 'decoupled', got {cfg.coupling!r}")
     if cfg.target_tau < 0 or cfg.target_tau > 1:
         raise ValueError(f"target_tau must be in [0, 1], got {cfg.target_tau}")
     num_states = int(env.observation_spec["state"].space.n)
     obs_size = int(env.observation_spec["observation"].shape[-1])
     num_actions = int(env.action_spec.n)
     qnet = HybridQ(num_states, obs_size, num_actions, hidden=tuple(cfg.hidden), init=cfg.init,
-                   residual_bound=cfg.residual_bound)
+                   residual_bound=cfg.residual_bound,
+                   features=local_features(env) if cfg.residual_inputs == "local" else None)
     if cfg.astar_init:
         prior = distance_prior(resolve_layout(cfg.layout), grid_of(env), scale=cfg.astar_scale)
         qnet.init_table_from(prior + cfg.init)
     greedy = TensorDictSequential(qnet, QValueModule(spec=env.action_spec_unbatched))
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
-    loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, target_tau=cfg.target_tau or None,
-                       loss_function=cfg.loss)
+    decoupled = cfg.coupling == "decoupled"  # its regression target never reads a target copy
+    loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, target_tau=None if decoupled else cfg.target_tau or None,
+                       loss_function=cfg.loss, coupling=cfg.coupling)
     optimizer = torch.optim.Adam(qnet.residual.parameters(), lr=cfg.lr)
 
     def schedules(frames: int) -> dict:

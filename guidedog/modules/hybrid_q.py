@@ -20,7 +20,7 @@ from torchrl.modules import MLP
 
 from guidedog.modules.qtable import QTable
 
-__all__ = ["BoundedResidual", "HybridQ", "distance_prior", "make_residual"]
+__all__ = ["BoundedResidual", "HybridQ", "SelectFeatures", "distance_prior", "make_residual"]
 
 
 class BoundedResidual(nn.Module):
@@ -42,17 +42,47 @@ class BoundedResidual(nn.Module):
         return self.bound * torch.tanh(self.net(x) / self.bound)
 
 
+class SelectFeatures(nn.Module):
+    """``x[..., indices]``: the residual's view of the flat observation.
+
+    Why: a residual that sees the GPS and heading can learn a value per place, which is the table's job (and a
+    per-place bias is what flips argmaxes the table had right). Fed only the local senses (LiDAR, velocity, gyro,
+    upright, the collision bit) it can only learn what holds across places: "something is close ahead".
+    """
+
+    def __init__(self, indices: Sequence[int]):
+        super().__init__()
+        indices = torch.as_tensor(list(indices), dtype=torch.long)
+        if indices.ndim != 1 or indices.numel() == 0:
+            raise ValueError("SelectFeatures needs a non-empty 1-D list of feature indices")
+        self.register_buffer("indices", indices)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.index_select(-1, self.indices)
+
+    def extra_repr(self) -> str:
+        return f"features={self.indices.numel()}"
+
+
 def make_residual(observation_size: int, num_actions: int, hidden: Sequence[int] = (64, 64),
-                  activation: type[nn.Module] = nn.ReLU, bound: float = 0.0) -> nn.Module:
+                  activation: type[nn.Module] = nn.ReLU, bound: float = 0.0,
+                  features: Sequence[int] | None = None) -> nn.Module:
     """An MLP ``observation_size -> hidden... -> num_actions`` whose last layer (weight and bias) is zero, wrapped
-    in :class:`BoundedResidual` when ``bound > 0``."""
-    mlp = MLP(in_features=int(observation_size), out_features=int(num_actions), num_cells=list(hidden),
+    in :class:`BoundedResidual` when ``bound > 0``; with ``features`` it reads only those observation indices
+    (:class:`SelectFeatures`)."""
+    if features is not None:
+        bad = [i for i in features if not 0 <= int(i) < int(observation_size)]
+        if bad:
+            raise ValueError(f"feature indices {bad} are outside the observation's {observation_size} entries")
+    in_features = len(features) if features is not None else int(observation_size)
+    mlp = MLP(in_features=in_features, out_features=int(num_actions), num_cells=list(hidden),
               activation_class=activation)
     last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
     with torch.no_grad():
         last.weight.zero_()
         last.bias.zero_()
-    return BoundedResidual(mlp, bound) if bound > 0 else mlp
+    net: nn.Module = mlp if features is None else nn.Sequential(SelectFeatures(features), mlp)
+    return BoundedResidual(net, bound) if bound > 0 else net
 
 
 class HybridQ(TensorDictModuleBase):
@@ -74,6 +104,7 @@ class HybridQ(TensorDictModuleBase):
         init: float = 0.0,
         residual: nn.Module | None = None,
         residual_bound: float = 0.0,
+        features: Sequence[int] | None = None,
         state_key: NestedKey = "state",
         observation_key: NestedKey = "observation",
         out_key: NestedKey = "action_value",
@@ -81,7 +112,7 @@ class HybridQ(TensorDictModuleBase):
         super().__init__()
         self.qtable = QTable(num_states, num_actions, init=init, in_key=state_key, out_key=out_key)
         self.residual = residual if residual is not None else make_residual(observation_size, num_actions, hidden,
-                                                                              bound=residual_bound)
+                                                                              bound=residual_bound, features=features)
         self.in_keys = [state_key, observation_key]
         self.out_keys = [out_key]
 

@@ -9,6 +9,18 @@ With ``Q(s, a) = T[s, a] + f_theta(o)[a]`` (:class:`~guidedog.modules.hybrid_q.H
 
 Both terms see the same TD error, computed before either moves (a Jacobi-style step, like TabularQLoss).
 
+``coupling="decoupled"`` instead makes the table plain tabular Q-learning and the residual a regression onto what
+the table leaves over::
+
+    y     = r + gamma * (1 - terminated) * max_a' T[s', a']
+    T[s, a]  <- T[s, a] + alpha * (y - T[s, a])                          (exactly TabularQLoss)
+    loss_residual = huber(f_theta(o)[a] - (y - T[s, a]))
+
+so the table converges to the mean target of its state and the residual to the deviation from that mean that the
+observation explains (a pedestrian ahead or not), with a fixed regression target (no bootstrap through the
+network, so no target copy). The table never bends to make room for the network, which can therefore not take
+over the value.
+
 Why the target uses the *live table* but a *target copy of the residual* (``target_tau``): the table is the
 tabular learner, and tabular Q-learning bootstraps from the current table (a lagged table would only slow the
 fast credit assignment the hybrid keeps it for); the residual is a function approximator bootstrapping on itself,
@@ -32,6 +44,7 @@ from guidedog.modules.hybrid_q import HybridQ
 __all__ = ["HybridQLoss", "TargetUpdater", "table_step"]
 
 _DUPLICATES = ("sequential", "mean", "sum")
+_COUPLINGS = ("joint", "decoupled")
 
 
 @torch.no_grad()
@@ -69,6 +82,9 @@ class HybridQLoss(LossModule):
     ``None`` uses the online residual in the target. ``alpha``, ``gamma`` are plain attributes (schedules assign
     them between calls). ``loss_function`` is ``"huber"`` (smooth L1) or ``"mse"``. ``residual_weight`` scales
     ``loss_residual`` (0 leaves the network where it is, e.g. until the table has learnt the maze).
+    ``coupling``: ``"joint"`` (both terms fit the hybrid TD error, above) or ``"decoupled"`` (the table is plain
+    tabular Q-learning, the residual fits what it leaves over; module docstring); ``"decoupled"`` never reads
+    the target copy, so pass ``target_tau=None`` with it.
     """
 
     @dataclass
@@ -87,8 +103,11 @@ class HybridQLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, module: HybridQ, gamma: float = 0.99, alpha: float = 0.1, target_tau: float | None = 0.005,
-                 loss_function: str = "huber", duplicates: str = "sequential"):
+                 loss_function: str = "huber", duplicates: str = "sequential", coupling: str = "joint"):
         super().__init__()
+        if coupling not in _COUPLINGS:
+            raise ValueError(f"coupling must be one of {_COUPLINGS}, got {coupling!r}")
+        self.coupling = coupling
         if duplicates not in _DUPLICATES:
             raise ValueError(f"duplicates must be one of {_DUPLICATES}, got {duplicates!r}")
         if loss_function not in ("huber", "mse"):
@@ -160,15 +179,18 @@ class HybridQLoss(LossModule):
         terminated = self._squeeze(next_td, stop_key).to(table.dtype)
         state = self.module.qtable._index(now)
 
+        decoupled = self.coupling == "decoupled"
         with torch.no_grad():
-            next_q = self.module.table_values(nxt) + self.module.residual_values(nxt, self.target_residual)
+            next_q = self.module.table_values(nxt)
+            if not decoupled:
+                next_q = next_q + self.module.residual_values(nxt, self.target_residual)
             target = reward + self.gamma * (1.0 - terminated) * next_q.max(-1).values
             table_sa = table[state, action]  # a copy: the table update below does not change it
 
         residual_sa = self.module.residual_values(now).gather(-1, action.unsqueeze(-1)).squeeze(-1)
         error = target - (table_sa + residual_sa)  # gradient reaches theta only
         delta = error.detach()
-        table_step(table, state, action, delta, self.alpha, self.duplicates)
+        table_step(table, state, action, target - table_sa if decoupled else delta, self.alpha, self.duplicates)
 
         if self.loss_function == "huber":
             loss = nn.functional.smooth_l1_loss(table_sa + residual_sa, target)
