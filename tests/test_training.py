@@ -157,3 +157,24 @@ def test_tabular_q_with_replay_updates_online_and_from_replay(tmp_path, monkeypa
     train("q", layout="simple", total_frames=40, num_envs=2, time_limit=10, eval_episodes=1, progress=False,
           media=False, run_dir=str(tmp_path / "replay"), replay_size=100, batch_size=8, updates_per_batch=3)
     assert sizes == [2, 8, 8, 8] * 20  # the fresh batch, then 3 replayed minibatches
+
+
+@pytest.mark.parametrize("cells", ["route", "free"])
+def test_curriculum_cells_choose_where_curriculum_starts_lie(cells):
+    import numpy as np
+
+    from guidedog.envs import resolve_layout
+    from guidedog.training.run import build_env
+
+    algo = get_algorithm("ppo")
+    cfg = algo.config_cls(layout="simple", curriculum_start=1.0, curriculum_end=1.0, curriculum_cells=cells)
+    layout = resolve_layout("simple")
+    env = build_env(cfg, algo, layout, 24, 0, curriculum=True)
+    starts = env.reset()["gps"].numpy()
+    route = layout.centred(layout.shortest_path())
+    off_route = np.linalg.norm(starts[:, None] - route[None], axis=-1).min(-1) > 0.4
+    assert off_route.any() == (cells == "free")  # free: side passages too; route: only the A* route's cells
+    env.close()
+    cfg.curriculum_cells = "anywhere"
+    with pytest.raises(ValueError, match="curriculum_cells"):
+        build_env(cfg, algo, layout, 1, 0, curriculum=True)

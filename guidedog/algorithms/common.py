@@ -20,6 +20,8 @@ class NavigationConfig(RunConfig):
     curriculum_start: float = option(0.0, "probability of starting on a random route cell at frame 0")
     curriculum_end: float = option(0.0, "... at frame curriculum_frames (linear in between, then constant)")
     curriculum_frames: int = option(500_000, "frames over which the start curriculum anneals")
+    curriculum_cells: str = option("route", "where a curriculum start lies: route (a cell of the A* route) | free "
+                                            "(any free cell that reaches the goal, so side passages too)")
 
 
 def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, heading_bins: int = 8,

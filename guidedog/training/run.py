@@ -31,9 +31,12 @@ EVAL_SEED_OFFSET = 10_000  # evaluation pedestrians never share streams with tra
 
 def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
               training: bool = False) -> TransformedEnv:
-    """The batched env with the algorithm's transforms; ``curriculum`` enables route starts (training only) and
+    """The batched env with the algorithm's transforms; ``curriculum`` enables curriculum starts (training only) and
     ``training`` applies ``train_time_limit`` (evaluation episodes always get the full ``time_limit``)."""
-    reset = {"mode": "route", "probability": curriculum_probability(cfg, 0)} if curriculum else None
+    cells = {"route": "route", "free": "band"}  # "band" with the default band: every reachable free cell
+    if cfg.curriculum_cells not in cells:
+        raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
+    reset = {"mode": cells[cfg.curriculum_cells], "probability": curriculum_probability(cfg, 0)} if curriculum else None
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
     base = make_env(layout, num_envs=num_envs, seed=seed, time_limit=time_limit, reset=reset)
     return TransformedEnv(base, Compose(*algorithm.transforms(cfg, layout)))
