@@ -12,10 +12,16 @@ from guidedog.config import option
 
 @dataclass
 class PPOConfig(NavigationConfig):
+    """Defaults measured on both mazes (docs/results.md). Curriculum starts lie on any free cell, not only on the
+    A* route: a policy that also reads the goal vector learns "head for the goal" and, started only on the route,
+    never learns the side regions of `simple` that lie towards the goal through a wall (seed 1 looped there)."""
+
     total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)")
-    curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
+    curriculum_start: float = option(0.8, "probability of a curriculum start (a random free cell) at frame 0")
     curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
     curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")
+    curriculum_cells: str = option("free", "where a curriculum start lies: route (a cell of the A* route) | free "
+                                           "(any free cell that reaches the goal)")
     gamma: float = option(0.99, "discount")
     gae_lambda: float = option(0.95, "GAE lambda")
     lr: float = option(3e-4, "Adam learning rate at frame 0 (annealed linearly to lr_end)")
