@@ -27,7 +27,7 @@ class HybridQConfig(QConfig):
     hidden: tuple[int, ...] = option((64, 64), "residual MLP hidden sizes (its last layer starts at zero)")
     residual_starts: int = option(60_000, "frames before the residual learns (until then: tabular q exactly, so "
                                           "the network, which generalises, cannot steer early exploration)")
-    residual_bound: float = option(0.3, "the residual is bound * tanh(mlp / bound), so the table carries the "
+    residual_bound: float = option(1.0, "the residual is bound * tanh(mlp / bound), so the table carries the "
                                         "value (0: unbounded)")
     coupling: str = option("decoupled", "joint: table and residual both fit the hybrid TD error; decoupled: the "
                                         "table is tabular q, the residual fits y - table (objectives/hybrid_q.py)")
