@@ -111,6 +111,21 @@ def test_bounded_residual_starts_at_zero_and_never_exceeds_its_bound():
         BoundedResidual(torch.nn.Identity(), 0.0)
 
 
+def train_on_chain(env, q, loss, steps=400):
+    """``steps`` random-action batches of the chain, each one loss call and one Adam step; the last loss output."""
+    optimizer = torch.optim.Adam(q.residual.parameters(), lr=1e-3)
+    td = env.reset()
+    for _ in range(steps):
+        td = env.rand_action(td)
+        transitions, td = env.step_and_maybe_reset(td)
+        out = loss(transitions)
+        optimizer.zero_grad()
+        out["loss_residual"].backward()
+        optimizer.step()
+        loss.update_target()  # a no-op without a target copy
+    return out
+
+
 @pytest.mark.parametrize(("target_tau", "bound"), [(0.05, 0.0), (None, 0.0), (0.05, 3.0)])
 def test_converges_to_q_star_on_a_chain(target_tau, bound):
     torch.manual_seed(0)
@@ -118,16 +133,7 @@ def test_converges_to_q_star_on_a_chain(target_tau, bound):
     env = ChainEnv(num_envs=16)
     q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=bound)
     loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=target_tau)
-    optimizer = torch.optim.Adam(q.residual.parameters(), lr=1e-3)
-    td = env.reset()
-    for _ in range(400):
-        td = env.rand_action(td)
-        transitions, td = env.step_and_maybe_reset(td)
-        out = loss(transitions)
-        optimizer.zero_grad()
-        out["loss_residual"].backward()
-        optimizer.step()
-        loss.update_target()
+    out = train_on_chain(env, q, loss)
     states = torch.arange(GOAL)
     values = q(TensorDict(state=states, observation=chain_observation(states), batch_size=[GOAL]))["action_value"]
     assert torch.allclose(values.detach(), q_star(gamma)[:GOAL], atol=1e-3), values
@@ -165,15 +171,7 @@ def test_decoupled_on_a_chain_reaches_q_star_with_a_residual_near_zero():
     env = ChainEnv(num_envs=16)
     q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=0.3)
     loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=None, coupling="decoupled")
-    optimizer = torch.optim.Adam(q.residual.parameters(), lr=1e-3)
-    td = env.reset()
-    for _ in range(400):
-        td = env.rand_action(td)
-        transitions, td = env.step_and_maybe_reset(td)
-        out = loss(transitions)
-        optimizer.zero_grad()
-        out["loss_residual"].backward()
-        optimizer.step()
+    train_on_chain(env, q, loss)
     assert torch.allclose(q.table[:GOAL], q_star(gamma)[:GOAL], atol=1e-3)  # the table alone is Q*
     states = torch.arange(GOAL)
     residual = q.residual(chain_observation(states))
