@@ -86,8 +86,6 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
 
     if cfg.residual_inputs not in ("local", "all"):
         raise ValueError(f"residual_inputs must be 'local' or 'all', got {cfg.residual_inputs!r}")
-    if cfg.coupling not in ("joint", "decoupled"):
-        raise ValueError(f"coupling must be 'joint' or 'decoupled', got {cfg.coupling!r}")
     if cfg.target_tau < 0 or cfg.target_tau > 1:
         raise ValueError(f"target_tau must be in [0, 1], got {cfg.target_tau}")
     num_states = int(env.observation_spec["state"].space.n)
