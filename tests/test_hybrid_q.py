@@ -161,6 +161,7 @@ def test_decoupled_table_is_tabular_q_and_the_residual_fits_what_it_leaves():
     TabularQLoss(reference, gamma=0.9, alpha=0.5)(td)
     assert torch.allclose(q.table, reference.table, atol=1e-6)  # the residual does not touch the table's update
     assert out["loss_residual"].item() == pytest.approx(torch.nn.functional.smooth_l1_loss(f, wanted).item(), abs=1e-6)
+    assert HybridQLoss(q, target_tau=0.05, coupling="decoupled").target_residual is None  # nothing reads one
     with pytest.raises(ValueError, match="coupling"):
         HybridQLoss(q, coupling="both")
 

@@ -100,8 +100,7 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
     greedy = TensorDictSequential(qnet, QValueModule(spec=env.action_spec_unbatched))
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
-    decoupled = cfg.coupling == "decoupled"  # its regression target never reads a target copy
-    loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, target_tau=None if decoupled else cfg.target_tau or None,
+    loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, target_tau=cfg.target_tau or None,
                        loss_function=cfg.loss, coupling=cfg.coupling)
     optimizer = torch.optim.Adam(qnet.residual.parameters(), lr=cfg.lr)
 

@@ -84,7 +84,7 @@ class HybridQLoss(LossModule):
     ``loss_residual`` (0 leaves the network where it is, e.g. until the table has learnt the maze).
     ``coupling``: ``"joint"`` (both terms fit the hybrid TD error, above) or ``"decoupled"`` (the table is plain
     tabular Q-learning, the residual fits what it leaves over; module docstring); ``"decoupled"`` never reads
-    the target copy, so pass ``target_tau=None`` with it.
+    a target copy, so it makes none and ``target_tau`` only has to be valid.
     """
 
     @dataclass
@@ -121,7 +121,7 @@ class HybridQLoss(LossModule):
         self.loss_function = loss_function
         self.duplicates = duplicates
         self.residual_weight = 1.0
-        if target_tau is None:
+        if target_tau is None or coupling == "decoupled":  # decoupled never bootstraps through the network
             self.target_residual = None
         else:
             self.target_residual = copy.deepcopy(module.residual).requires_grad_(False)
