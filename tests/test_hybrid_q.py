@@ -179,6 +179,42 @@ def test_decoupled_on_a_chain_reaches_q_star_with_a_residual_near_zero():
     assert residual.abs().max() < 0.05  # deterministic: nothing is left for the residual to explain
 
 
+def test_advantage_table_is_tabular_q_and_the_residual_fits_the_sampled_advantage():
+    torch.manual_seed(0)
+    q = HybridQ(num_states=4, observation_size=OBS, num_actions=2, hidden=(8,))
+    init = torch.tensor([[0.5, -1.0], [2.0, 1.0], [0.0, 3.0], [0.0, 0.0]])
+    q.init_table_from(init)
+    reference = QTable(4, 2)
+    reference.init_from(init)
+    td = batch(states=[0, 1, 0], actions=[1, 0, 1], rewards=[1.0, -0.5, 0.2], next_states=[2, 3, 1],
+               terminated=[False, True, False])
+    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=0.05, coupling="advantage")
+    assert loss.target_residual is None
+    with torch.no_grad():
+        y = torch.tensor([1.0, -0.5, 0.2]) + 0.9 * torch.tensor([1.0, 0.0, 1.0]) * init[[2, 3, 1]].max(-1).values
+        wanted = y - init[[0, 1, 0]].max(-1).values  # y - V_T(s), not y - T[s, a]
+    out = loss(td)  # a fresh residual is zero, so the loss is the Huber loss of the advantage itself
+    TabularQLoss(reference, gamma=0.9, alpha=0.5)(td)
+    assert torch.allclose(q.table, reference.table, atol=1e-6)
+    assert out["loss_residual"].item() == pytest.approx(
+        torch.nn.functional.smooth_l1_loss(torch.zeros(3), wanted).item(), abs=1e-6)
+
+
+def test_advantage_on_a_chain_learns_q_star_minus_v_star():
+    torch.manual_seed(0)
+    gamma = 0.9
+    env = ChainEnv(num_envs=16)
+    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=2.0)
+    loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=None, coupling="advantage")
+    train_on_chain(env, q, loss)
+    star = q_star(gamma)[:GOAL]
+    assert torch.allclose(q.table[:GOAL], star, atol=1e-3)  # the table alone is still Q*
+    residual = q.residual(chain_observation(torch.arange(GOAL)))
+    advantage = star - star.max(-1, keepdim=True).values
+    assert (residual - advantage).abs().max() < 0.1
+    assert torch.equal((q.table[:GOAL] + residual).argmax(-1), star.argmax(-1))  # it sharpens, never flips
+
+
 def test_residual_on_local_features_ignores_the_others():
     torch.manual_seed(0)
     net = make_residual(10, 3, hidden=(8,), bound=0.5, features=[4, 5, 6, 7, 8, 9])

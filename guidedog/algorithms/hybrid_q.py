@@ -30,7 +30,8 @@ class HybridQConfig(QConfig):
     residual_bound: float = option(1.0, "the residual is bound * tanh(mlp / bound), so the table carries the "
                                         "value (0: unbounded)")
     coupling: str = option("decoupled", "joint: table and residual both fit the hybrid TD error; decoupled: the "
-                                        "table is tabular q, the residual fits y - table (objectives/hybrid_q.py)")
+                                        "table is tabular q, the residual fits y - T[s, a]; advantage: the table "
+                                        "is tabular q, the residual fits y - max T[s] (objectives/hybrid_q.py)")
     residual_inputs: str = option("local", "what the residual reads: local (LiDAR, velocity, gyro, upright, "
                                            "collision bit) | all (also GPS, heading, goal vector)")
     lr: float = option(5e-4, "Adam learning rate of the residual")

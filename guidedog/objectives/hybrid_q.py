@@ -44,7 +44,7 @@ from guidedog.modules.hybrid_q import HybridQ
 __all__ = ["HybridQLoss", "TargetUpdater", "table_step"]
 
 _DUPLICATES = ("sequential", "mean", "sum")
-_COUPLINGS = ("joint", "decoupled")
+_COUPLINGS = ("joint", "decoupled", "advantage")
 
 
 @torch.no_grad()
@@ -121,7 +121,7 @@ class HybridQLoss(LossModule):
         self.loss_function = loss_function
         self.duplicates = duplicates
         self.residual_weight = 1.0
-        if target_tau is None or coupling == "decoupled":  # decoupled never bootstraps through the network
+        if target_tau is None or coupling != "joint":  # only joint bootstraps through the network
             self.target_residual = None
         else:
             self.target_residual = copy.deepcopy(module.residual).requires_grad_(False)
@@ -179,21 +179,24 @@ class HybridQLoss(LossModule):
         terminated = self._squeeze(next_td, stop_key).to(table.dtype)
         state = self.module.qtable._index(now)
 
-        decoupled = self.coupling == "decoupled"
+        decoupled = self.coupling != "joint"  # decoupled and advantage: the table is plain tabular Q-learning
         with torch.no_grad():
             next_q = self.module.table_values(nxt)
             if not decoupled:
                 next_q = next_q + self.module.residual_values(nxt, self.target_residual)
             target = reward + self.gamma * (1.0 - terminated) * next_q.max(-1).values
             table_sa = table[state, action]  # a copy: the table update below does not change it
+            # what the residual's output is compared with: T[s, a] (so it fits y - T[s, a]) or, for advantage,
+            # max_b T[s, b] (so it fits the sampled advantage y - V_T(s))
+            baseline = table[state].max(-1).values if self.coupling == "advantage" else table_sa
 
         residual_sa = self.module.residual_values(now).gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        error = target - (table_sa + residual_sa)  # gradient reaches theta only
-        delta = error.detach()
+        error = target - (baseline + residual_sa)  # gradient reaches theta only
+        delta = (target - (table_sa + residual_sa)).detach()  # the hybrid Q's TD error (logged)
         table_step(table, state, action, target - table_sa if decoupled else delta, self.alpha, self.duplicates)
 
         if self.loss_function == "huber":
-            loss = nn.functional.smooth_l1_loss(table_sa + residual_sa, target)
+            loss = nn.functional.smooth_l1_loss(baseline + residual_sa, target)
         else:
             loss = error.pow(2).mean()
         return TensorDict(
