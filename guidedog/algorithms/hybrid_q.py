@@ -32,6 +32,8 @@ class HybridQConfig(QConfig):
     coupling: str = option("decoupled", "joint: table and residual both fit the hybrid TD error; decoupled: the "
                                         "table is tabular q, the residual fits y - T[s, a]; advantage: the table "
                                         "is tabular q, the residual fits y - max T[s] (objectives/hybrid_q.py)")
+    next_action: str = option("table", "decoupled/advantage: the table bootstraps from max T[s'] (table) or from "
+                                       "T[s', the hybrid's greedy action] (hybrid)")
     residual_inputs: str = option("local", "what the residual reads: local (LiDAR, velocity, gyro, upright, "
                                            "collision bit) | all (also GPS, heading, goal vector)")
     lr: float = option(5e-4, "Adam learning rate of the residual")
@@ -102,7 +104,8 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
     loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, target_tau=cfg.target_tau or None,
-                       loss_function=cfg.loss, coupling=cfg.coupling)
+                       loss_function=cfg.loss, coupling=cfg.coupling,
+                       next_action=cfg.next_action)
     optimizer = torch.optim.Adam(qnet.residual.parameters(), lr=cfg.lr)
 
     def schedules(frames: int) -> dict:

@@ -21,6 +21,26 @@ observation explains (a pedestrian ahead or not), with a fixed regression target
 network, so no target copy). The table never bends to make room for the network, which can therefore not take
 over the value.
 
+``coupling="advantage"`` keeps that table and regresses the residual onto the sampled advantage instead::
+
+    loss_residual = huber(f_theta(o)[a] - (y - max_b T[s, b]))
+
+so ``f_theta(o)[a]`` estimates, from the local senses alone, how much worse than the table's best action ``a``
+is (about ``-step_cost`` for WAIT in open space, a collision's cost for FORWARD with someone ahead). Added to the
+table it changes nothing where the table's best action is clearly best and breaks the table's near-ties the way
+the observation says: those near-ties are where a greedy table stalls.
+
+``next_action="hybrid"`` (with ``decoupled`` or ``advantage``) selects the bootstrap action with the hybrid Q and
+evaluates it with the table, as Double DQN selects with one network and evaluates with another::
+
+    y     = r + gamma * (1 - terminated) * T[s', argmax_a' (T[s', a'] + f_theta(o')[a'])]
+
+Why: with ``max_a' T[s', a']`` the table values the table's own greedy policy, not the policy the agent follows.
+Where the residual makes the agent WAIT in front of a wall, the table still believes the next step will move, so
+WAIT keeps costing only one step and nothing ever ends the stall. Evaluating the hybrid's own choice, a stall's
+WAIT bootstraps from WAIT again, its value falls towards ``-step_cost / (1 - gamma)`` and the table overrules
+the residual there. With a zero residual it is exactly ``max_a' T[s', a']``.
+
 Why the target uses the *live table* but a *target copy of the residual* (``target_tau``): the table is the
 tabular learner, and tabular Q-learning bootstraps from the current table (a lagged table would only slow the
 fast credit assignment the hybrid keeps it for); the residual is a function approximator bootstrapping on itself,
@@ -45,6 +65,7 @@ __all__ = ["HybridQLoss", "TargetUpdater", "table_step"]
 
 _DUPLICATES = ("sequential", "mean", "sum")
 _COUPLINGS = ("joint", "decoupled", "advantage")
+_NEXT_ACTIONS = ("table", "hybrid")
 
 
 @torch.no_grad()
@@ -82,9 +103,13 @@ class HybridQLoss(LossModule):
     ``None`` uses the online residual in the target. ``alpha``, ``gamma`` are plain attributes (schedules assign
     them between calls). ``loss_function`` is ``"huber"`` (smooth L1) or ``"mse"``. ``residual_weight`` scales
     ``loss_residual`` (0 leaves the network where it is, e.g. until the table has learnt the maze).
-    ``coupling``: ``"joint"`` (both terms fit the hybrid TD error, above) or ``"decoupled"`` (the table is plain
-    tabular Q-learning, the residual fits what it leaves over; module docstring); ``"decoupled"`` never reads
-    a target copy, so it makes none and ``target_tau`` only has to be valid.
+    ``coupling``: ``"joint"`` (both terms fit the hybrid TD error, above), ``"decoupled"`` (the table is plain
+    tabular Q-learning, the residual fits what it leaves over) or ``"advantage"`` (that table, the residual fits
+    the sampled advantage; module docstring); only ``"joint"`` reads a target copy, the others make none and
+    ``target_tau`` only has to be valid.
+    ``next_action`` (``"decoupled"`` and ``"advantage"``): the table bootstraps from ``max_a' T[s', a']``
+    (``"table"``: plain tabular Q-learning) or from ``T[s', a*]`` with ``a* = argmax_a' (T[s', a'] +
+    f_theta(o')[a'])``, the action the hybrid agent takes (``"hybrid"``; module docstring).
     """
 
     @dataclass
@@ -103,11 +128,18 @@ class HybridQLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, module: HybridQ, gamma: float = 0.99, alpha: float = 0.1, target_tau: float | None = 0.005,
-                 loss_function: str = "huber", duplicates: str = "sequential", coupling: str = "joint"):
+                 loss_function: str = "huber", duplicates: str = "sequential", coupling: str = "joint",
+                 next_action: str = "table"):
         super().__init__()
         if coupling not in _COUPLINGS:
             raise ValueError(f"coupling must be one of {_COUPLINGS}, got {coupling!r}")
+        if next_action not in _NEXT_ACTIONS:
+            raise ValueError(f"next_action must be one of {_NEXT_ACTIONS}, got {next_action!r}")
+        if next_action == "hybrid" and coupling == "joint":
+            raise ValueError("next_action='hybrid' needs coupling 'decoupled' or 'advantage' (joint bootstraps "
+                             "from the hybrid Q already)")
         self.coupling = coupling
+        self.next_action = next_action
         if duplicates not in _DUPLICATES:
             raise ValueError(f"duplicates must be one of {_DUPLICATES}, got {duplicates!r}")
         if loss_function not in ("huber", "mse"):
@@ -184,7 +216,12 @@ class HybridQLoss(LossModule):
             next_q = self.module.table_values(nxt)
             if not decoupled:
                 next_q = next_q + self.module.residual_values(nxt, self.target_residual)
-            target = reward + self.gamma * (1.0 - terminated) * next_q.max(-1).values
+            if decoupled and self.next_action == "hybrid":  # the table evaluates the action the agent would take
+                chosen = (next_q + self.module.residual_values(nxt)).argmax(-1, keepdim=True)
+                next_value = next_q.gather(-1, chosen).squeeze(-1)
+            else:
+                next_value = next_q.max(-1).values
+            target = reward + self.gamma * (1.0 - terminated) * next_value
             table_sa = table[state, action]  # a copy: the table update below does not change it
             # what the residual's output is compared with: T[s, a] (so it fits y - T[s, a]) or, for advantage,
             # max_b T[s, b] (so it fits the sampled advantage y - V_T(s))
