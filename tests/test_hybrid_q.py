@@ -200,6 +200,25 @@ def test_advantage_table_is_tabular_q_and_the_residual_fits_the_sampled_advantag
         torch.nn.functional.smooth_l1_loss(torch.zeros(3), wanted).item(), abs=1e-6)
 
 
+def test_next_action_hybrid_bootstraps_from_the_table_value_of_the_hybrid_greedy_action():
+    q = HybridQ(num_states=3, observation_size=OBS, num_actions=2, hidden=(8,), residual_bound=5.0)
+    init = torch.tensor([[0.0, 0.0], [2.0, 1.0], [0.0, 0.0]])
+    q.init_table_from(init)
+    last = [m for m in q.residual.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.bias.copy_(torch.tensor([0.0, 3.0]))  # f = (0, 3) everywhere: the hybrid prefers action 1
+    td = batch(states=[0], actions=[0], rewards=[0.5], next_states=[1], terminated=[False])
+    wanted = {"table": 0.5 + 0.9 * 2.0, "hybrid": 0.5 + 0.9 * 1.0}  # max T[s'] against T[s', argmax (T + f)]
+    for next_action, y in wanted.items():
+        q.init_table_from(init)
+        HybridQLoss(q, gamma=0.9, alpha=1.0, coupling="advantage", next_action=next_action)(td.clone())
+        assert q.table[0, 0].item() == pytest.approx(y)  # alpha 1: the table entry is the target
+    with pytest.raises(ValueError, match="next_action"):
+        HybridQLoss(q, coupling="joint", next_action="hybrid")
+    with pytest.raises(ValueError, match="next_action"):
+        HybridQLoss(q, coupling="advantage", next_action="policy")
+
+
 def test_advantage_on_a_chain_learns_q_star_minus_v_star():
     torch.manual_seed(0)
     gamma = 0.9
