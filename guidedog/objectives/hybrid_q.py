@@ -136,8 +136,8 @@ class HybridQLoss(LossModule):
         if next_action not in _NEXT_ACTIONS:
             raise ValueError(f"next_action must be one of {_NEXT_ACTIONS}, got {next_action!r}")
         if next_action == "hybrid" and coupling == "joint":
-            raise ValueError("next_action='hybrid' needs coupling 'decoupled' or 'advantage' (joint bootstraps "
-                             "from the hybrid Q already)")
+            raise ValueError("next_action='hybrid' needs coupling 'decoupled' or 'advantage'; with coupling='joint' "
+                             "set next_action='table' (joint bootstraps from max of the hybrid Q already)")
         self.coupling = coupling
         self.next_action = next_action
         if duplicates not in _DUPLICATES:
