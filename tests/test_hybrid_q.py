@@ -166,16 +166,17 @@ def test_decoupled_table_is_tabular_q_and_the_residual_fits_what_it_leaves():
         HybridQLoss(q, coupling="both")
 
 
-def test_decoupled_on_a_chain_reaches_q_star_with_a_residual_near_zero():
+def table_and_residual_after_chain(coupling, bound):
+    """Train a hybrid with ``coupling`` on the chain (gamma 0.9); its table, its residual per state, and Q*."""
     torch.manual_seed(0)
-    gamma = 0.9
-    env = ChainEnv(num_envs=16)
-    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=0.3)
-    loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=None, coupling="decoupled")
-    train_on_chain(env, q, loss)
-    assert torch.allclose(q.table[:GOAL], q_star(gamma)[:GOAL], atol=1e-3)  # the table alone is Q*
-    states = torch.arange(GOAL)
-    residual = q.residual(chain_observation(states))
+    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=bound)
+    train_on_chain(ChainEnv(num_envs=16), q, HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=None, coupling=coupling))
+    return q.table[:GOAL], q.residual(chain_observation(torch.arange(GOAL))), q_star(0.9)[:GOAL]
+
+
+def test_decoupled_on_a_chain_reaches_q_star_with_a_residual_near_zero():
+    table, residual, star = table_and_residual_after_chain("decoupled", 0.3)
+    assert torch.allclose(table, star, atol=1e-3)  # the table alone is Q*
     assert residual.abs().max() < 0.05  # deterministic: nothing is left for the residual to explain
 
 
@@ -220,18 +221,11 @@ def test_next_action_hybrid_bootstraps_from_the_table_value_of_the_hybrid_greedy
 
 
 def test_advantage_on_a_chain_learns_q_star_minus_v_star():
-    torch.manual_seed(0)
-    gamma = 0.9
-    env = ChainEnv(num_envs=16)
-    q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=2.0)
-    loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=None, coupling="advantage")
-    train_on_chain(env, q, loss)
-    star = q_star(gamma)[:GOAL]
-    assert torch.allclose(q.table[:GOAL], star, atol=1e-3)  # the table alone is still Q*
-    residual = q.residual(chain_observation(torch.arange(GOAL)))
+    table, residual, star = table_and_residual_after_chain("advantage", 2.0)
+    assert torch.allclose(table, star, atol=1e-3)  # the table alone is still Q*
     advantage = star - star.max(-1, keepdim=True).values
     assert (residual - advantage).abs().max() < 0.1
-    assert torch.equal((q.table[:GOAL] + residual).argmax(-1), star.argmax(-1))  # it sharpens, never flips
+    assert torch.equal((table + residual).argmax(-1), star.argmax(-1))  # it sharpens, never flips
 
 
 def test_residual_on_local_features_ignores_the_others():
