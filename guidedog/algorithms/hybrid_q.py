@@ -30,8 +30,8 @@ class HybridQConfig(QConfig):
     residual_bound: float = option(1.0, "the residual is bound * tanh(mlp / bound), so the table carries the "
                                         "value (0: unbounded)")
     coupling: str = option("joint", "joint: table and residual both fit the hybrid TD error; decoupled: the "
-                                        "table is tabular q, the residual fits y - T[s, a]; advantage: the table "
-                                        "is tabular q, the residual fits y - max T[s] (objectives/hybrid_q.py)")
+                                    "table is tabular q, the residual fits y - T[s, a]; advantage: the table is "
+                                    "tabular q, the residual fits y - max T[s] (objectives/hybrid_q.py)")
     next_action: str = option("table", "decoupled/advantage: the table bootstraps from max T[s'] (table) or from "
                                        "T[s', the hybrid's greedy action] (hybrid); joint needs table")
     residual_inputs: str = option("local", "what the residual reads: local (LiDAR, velocity, gyro, upright, "

@@ -211,12 +211,12 @@ class HybridQLoss(LossModule):
         terminated = self._squeeze(next_td, stop_key).to(table.dtype)
         state = self.module.qtable._index(now)
 
-        decoupled = self.coupling != "joint"  # decoupled and advantage: the table is plain tabular Q-learning
+        plain_table = self.coupling != "joint"  # decoupled and advantage: the table is plain tabular Q-learning
         with torch.no_grad():
             next_q = self.module.table_values(nxt)
-            if not decoupled:
+            if not plain_table:
                 next_q = next_q + self.module.residual_values(nxt, self.target_residual)
-            if decoupled and self.next_action == "hybrid":  # the table evaluates the action the agent would take
+            if self.next_action == "hybrid":  # the table evaluates the action the agent would take (never joint)
                 chosen = (next_q + self.module.residual_values(nxt)).argmax(-1, keepdim=True)
                 next_value = next_q.gather(-1, chosen).squeeze(-1)
             else:
@@ -230,7 +230,7 @@ class HybridQLoss(LossModule):
         residual_sa = self.module.residual_values(now).gather(-1, action.unsqueeze(-1)).squeeze(-1)
         error = target - (baseline + residual_sa)  # gradient reaches theta only
         delta = (target - (table_sa + residual_sa)).detach()  # the hybrid Q's TD error (logged)
-        table_step(table, state, action, target - table_sa if decoupled else delta, self.alpha, self.duplicates)
+        table_step(table, state, action, target - table_sa if plain_table else delta, self.alpha, self.duplicates)
 
         if self.loss_function == "huber":
             loss = nn.functional.smooth_l1_loss(baseline + residual_sa, target)
