@@ -150,7 +150,7 @@ def test_gymnasium_adapter_passes_the_checker():
 def test_episode_statistics_remember_the_start_distance_for_spl():
     from torchrl.envs import TransformedEnv
 
-    from guidedog.collectors.records import spl
+    from guidedog.logging.records import spl
 
     layout = ge.Layout.builtin("simple")
     env = TransformedEnv(make_env(layout, num_envs=4, seed=0, reset={"mode": "route"}), ge.EpisodeStatistics())

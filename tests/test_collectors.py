@@ -16,15 +16,14 @@ from torchrl.collectors import Collector, MultiSyncCollector, RandomPolicy
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from guidedog.collectors import (
+from guidedog.collectors import make_collector, make_replay_buffer
+from guidedog.logging import (
     COLUMNS,
     EpisodeRecorder,
     RecordsError,
     as_columns,
     log_metrics,
-    make_collector,
     make_logger,
-    make_replay_buffer,
     read_records,
     spl,
 )

@@ -14,7 +14,7 @@ from scipy import stats
 from guidedog.analysis import statistics as st
 from guidedog.analysis.report import markdown_to_html, write_report
 from guidedog.analysis.study import StudyConfig, StudyError, execute, plan, run_study
-from guidedog.collectors.records import EpisodeRecorder
+from guidedog.logging.records import EpisodeRecorder
 from guidedog.config import parse_cli
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -173,7 +173,7 @@ def test_analysis_figures_and_report_from_a_fake_study(fake_study):
 
 def test_vectorised_smoothing_matches_plots_smooth():
     from guidedog.analysis.figures import rolling_median, trailing_mean
-    from guidedog.analysis.plots import smooth
+    from guidedog.training.plots import smooth
 
     x = np.random.default_rng(4).normal(size=500)
     x[::7], x[100:180] = np.nan, np.nan

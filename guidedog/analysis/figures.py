@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from guidedog.analysis.plots import smooth, trailing_windows
+from guidedog.training.plots import smooth, trailing_windows
 
 X_AXES = ("episodes", "frames")
 GRID_POINTS = 300

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from guidedog.analysis.plots import load_records
+from guidedog.training.plots import load_records
 
 ALPHA = 0.05
 

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from guidedog.collectors.records import shortest_route
+from guidedog.logging.records import shortest_route
 
 EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length",
                 "min_clearance", "start_distance")

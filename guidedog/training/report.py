@@ -47,7 +47,7 @@ def greedy_episode(run, parts, render: bool, size: int = 240, every: int = 2):
 
 def write_run_outputs(run, parts) -> dict:
     """Plots from the episode records, and (if ``media``) the greedy GIF and trajectory picture."""
-    from guidedog.analysis.plots import plot_training
+    from guidedog.training.plots import plot_training
 
     out = {"plots": [str(p) for p in plot_training(run.dir / "episodes.csv", run.dir / "plots")]}
     if not run.cfg.media:

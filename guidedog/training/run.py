@@ -46,7 +46,7 @@ class Run:
     """Shared machinery of one training run (see the module docstring for what it writes)."""
 
     def __init__(self, cfg, algorithm):
-        from guidedog.collectors import EpisodeRecorder, make_logger
+        from guidedog.logging import EpisodeRecorder, make_logger
 
         self.cfg, self.algorithm = cfg, algorithm
         if cfg.num_envs < 1 or cfg.total_frames < 1 or cfg.eval_episodes < 1:
@@ -159,7 +159,7 @@ class Run:
 
     def after_update(self, parts, metrics: dict, schedule: dict) -> None:
         """Log one metrics dict, evaluate and checkpoint when due."""
-        from guidedog.collectors import log_metrics
+        from guidedog.logging import log_metrics
 
         if self.recent:
             metrics["train/success_rate_100"] = float(np.mean([r["reached_goal"] for r in self.recent]))
