@@ -22,33 +22,63 @@ class ConfigError(ValueError):
     """A bad config key or value; the message names it and what was expected."""
 
 
-def option(default, help: str = "", **kwargs):  # noqa: A002 - mirrors argparse's name
-    """A dataclass field with a help text shown by ``--help``."""
+def option(default, help: str = "", *, choices: tuple | None = None, minimum: float | None = None,  # noqa: A002
+           **kwargs):
+    """A dataclass field with a help text shown by ``--help``; ``choices`` and ``minimum`` are checked whenever
+    a config is made (so a bad value is a :class:`ConfigError` naming the key, before anything runs)."""
+    metadata = {"help": help, "choices": choices, "minimum": minimum}
     if isinstance(default, list | dict | set):
-        return field(default_factory=lambda: type(default)(default), metadata={"help": help}, **kwargs)
-    return field(default=default, metadata={"help": help}, **kwargs)
+        return field(default_factory=lambda: type(default)(default), metadata=metadata, **kwargs)
+    return field(default=default, metadata=metadata, **kwargs)
+
+
+class Validated:
+    """Checks every field's ``choices`` and ``minimum`` (see :func:`option`) after ``__init__``."""
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            choices, minimum = f.metadata.get("choices"), f.metadata.get("minimum")
+            if choices is not None and value not in choices:
+                close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
+                hint = f"; did you mean {close[0]}?" if close else ""
+                raise ConfigError(f"config key {f.name!r}: expected one of {' | '.join(map(str, choices))}, "
+                                  f"got {value!r}{hint}")
+            if minimum is not None and isinstance(value, int | float) and not value >= minimum:
+                raise ConfigError(f"config key {f.name!r}: must be >= {minimum}, got {value!r}")
+
+
+LOGGER_KINDS = ("csv", "tensorboard", "wandb")
+BUDGET_KEYS = ("total_frames", "max_episodes", "eval_every", "logger", "progress")  # may change on resume
 
 
 @dataclass
-class RunConfig:
+class RunConfig(Validated):
     """Keys every recipe shares."""
 
     algorithm: str = option("", "registered algorithm name (set by the recipe)")
     layout: str = option("simple", "built-in layout name or path to a text map")
     seed: int = option(0, "seeds the env streams (sub-env i: seed + i) and torch")
-    total_frames: int = option(200_000, "macro-steps to train for (all envs together)")
-    max_episodes: int = option(0, "also stop after this many training episodes (0: no episode budget)")
-    num_envs: int = option(32, "robots stepped together in one batched env")
-    logger: str = option("csv", "csv | tensorboard | wandb (wandb runs offline without an account)")
+    total_frames: int = option(200_000, "macro-steps to train for (all envs together)", minimum=1)
+    max_episodes: int = option(0, "also stop after this many training episodes (0: no episode budget)", minimum=0)
+    num_envs: int = option(32, "robots stepped together in one batched env", minimum=1)
+    num_workers: int = option(1, "collector processes, each stepping num_envs robots (1: in this process)",
+                              minimum=1)
+    logger: str = option("csv", "csv | tensorboard | wandb (wandb runs offline without an account)",
+                         choices=LOGGER_KINDS)
     run_dir: str = option("", "run folder; default runs/<algorithm>_<layout>_s<seed>")
-    resume: str = option("", "a run folder or checkpoint file to continue from")
-    eval_every: int = option(50_000, "frames between greedy evaluations from the fixed start (0: only at the end)")
-    eval_episodes: int = option(10, "episodes per greedy evaluation")
-    time_limit: int = option(600, "macro-steps per episode before a timeout (evaluation always uses it)")
+    resume: str = option("", "a run folder to continue: its saved config is used; only "
+                             f"{', '.join(BUDGET_KEYS)} may change")
+    eval_every: int = option(50_000, "frames between greedy evaluations from the fixed start (0: only at the end)",
+                             minimum=0)
+    eval_episodes: int = option(10, "episodes per greedy evaluation", minimum=1)
+    time_limit: int = option(600, "macro-steps per episode before a timeout (evaluation always uses it)", minimum=1)
     train_time_limit: int = option(0, "macro-steps per training episode before a timeout (0: time_limit); "
-                                      "shorter episodes mean more (curriculum) starts for the same frames")
+                                      "shorter episodes mean more (curriculum) starts for the same frames",
+                                   minimum=0)
     progress: bool = option(True, "show a progress bar")
     media: bool = option(True, "write a GIF of one greedy episode and a trajectory picture at the end")
+    torch_threads: int = option(1, "torch threads while training (restored afterwards; 0: leave as is)", minimum=0)
 
 
 def _strip_optional(tp):
@@ -118,13 +148,7 @@ def _fields(cls) -> dict[str, dataclasses.Field]:
 def apply_overrides(config, overrides: dict[str, str] | list[str]):
     """A copy of ``config`` with ``key=value`` overrides (strings) applied and type-checked."""
     if isinstance(overrides, list | tuple):
-        pairs = {}
-        for arg in overrides:
-            key, sep, value = arg.partition("=")
-            if not sep or not key:
-                raise ConfigError(f"expected key=value, got {arg!r} (see --help)")
-            pairs[key.strip().lstrip("-").replace("-", "_")] = value
-        overrides = pairs
+        overrides = parse_overrides(list(overrides))
     fields = _fields(type(config))
     hints = typing.get_type_hints(type(config))
     changes = {}
@@ -135,6 +159,17 @@ def apply_overrides(config, overrides: dict[str, str] | list[str]):
             raise ConfigError(f"unknown config key {key!r}{hint} (see --help for the keys)")
         changes[key] = _convert(key, raw, hints[key]) if isinstance(raw, str) else raw
     return dataclasses.replace(config, **changes)
+
+
+def parse_overrides(argv: list[str]) -> dict[str, str]:
+    """``["key=value", ...]`` -> ``{key: value}`` (``--key=value`` and dashes in keys accepted)."""
+    pairs = {}
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"expected key=value, got {arg!r} (see --help)")
+        pairs[key.strip().lstrip("-").replace("-", "_")] = value
+    return pairs
 
 
 def help_text(config) -> str:

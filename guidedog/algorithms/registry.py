@@ -14,6 +14,13 @@ from dataclasses import dataclass
 FAMILIES = ("off_policy", "on_policy")
 
 
+class UnknownAlgorithmError(KeyError, ValueError):
+    """A name no registered algorithm has (a ``ValueError`` too, so commands report it in one line)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 @dataclass(frozen=True)
 class Algorithm:
     """``build(config, env) -> parts`` makes the modules and losses for an env; ``family`` picks the loop.
@@ -67,7 +74,7 @@ def get_algorithm(name: str) -> Algorithm:
     if name not in _REGISTRY:
         close = difflib.get_close_matches(name, _REGISTRY, n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise KeyError(f"unknown algorithm {name!r}{hint}; registered: {', '.join(sorted(_REGISTRY))}")
+        raise UnknownAlgorithmError(f"unknown algorithm {name!r}{hint}; registered: {', '.join(sorted(_REGISTRY))}")
     return _REGISTRY[name]
 
 

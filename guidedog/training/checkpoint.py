@@ -1,46 +1,59 @@
-"""Checkpoints: every module, optimiser and counter needed to resume, written atomically."""
+"""Checkpoints: what a run's future depends on, written atomically, read back with errors that name the file.
+
+A checkpoint is one ``torch.save`` dict: ``format``, ``meta`` (algorithm, layout), ``counters`` (frames,
+episodes), ``modules`` and ``optimizers`` (state dicts), ``updater`` and ``hooks`` (their own state: the best
+evaluation, the next evaluation's frame, ...) and ``rng`` (torch, python, numpy). The env's random streams are
+not in it yet: a resumed run restarts them from the seed (see docs/architecture.md).
+"""
 
 from __future__ import annotations
 
 import os
-import random
 from pathlib import Path
 
 import torch
 
-FORMAT = "guidedog-checkpoint-1"
+FORMAT = "guidedog-checkpoint-2"
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used: missing, corrupt, or from another algorithm / layout."""
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: missing, corrupt, from another algorithm / layout, or not finite."""
 
 
-def save_checkpoint(path: str | Path, *, modules: dict, optimizers: dict, counters: dict, meta: dict) -> None:
-    """Write ``path`` atomically (a crash mid-write never leaves a half-written checkpoint)."""
+def _finite(state_dicts: dict) -> bool:
+    for sd in state_dicts.values():
+        for value in sd.values():
+            if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
+                return False
+    return True
+
+
+def save_checkpoint(path: str | Path, state: dict) -> None:
+    """Write ``state`` to ``path`` atomically: a crash mid-write never leaves a half-written checkpoint, and
+    weights that are not finite are never written (the previous checkpoint stays)."""
     path = Path(path)
+    if not _finite(state.get("modules", {})):
+        raise CheckpointError(f"refusing to write {str(path)!r}: a module holds NaN or infinite values")
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        "format": FORMAT,
-        "meta": meta,
-        "counters": counters,
-        "modules": {k: m.state_dict() for k, m in modules.items()},
-        "optimizers": {k: o.state_dict() for k, o in optimizers.items() if o is not None},
-        "rng": {"torch": torch.get_rng_state(), "python": random.getstate()},  # env streams restart by seed
-    }
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
+    torch.save({"format": FORMAT, **state}, tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str | Path, *, modules: dict, optimizers: dict, expect: dict) -> dict:
-    """Restore ``modules`` and ``optimizers`` in place from ``path``; returns the saved counters.
-
-    ``expect`` (e.g. algorithm and layout) must match the checkpoint's meta, so a DQN checkpoint is never
-    loaded into a PPO run. Every problem raises :class:`CheckpointError` naming the file.
-    """
+def checkpoint_path(path: str | Path, name: str = "last") -> Path:
+    """A run folder's ``checkpoints/<name>.pt``, or ``path`` itself when it is a file."""
     path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoints" / "last.pt"
+    return path / "checkpoints" / f"{name}.pt" if path.is_dir() else path
+
+
+def load_checkpoint(path: str | Path, *, modules: dict | None = None, optimizers: dict | None = None,
+                    expect: dict | None = None) -> dict:
+    """Read a checkpoint (a file, or a run folder's ``checkpoints/last.pt``), check that its ``meta`` matches
+    ``expect`` (so a DQN checkpoint is never loaded into a PPO run), restore ``modules`` and ``optimizers`` in
+    place if given, and return the whole state. Every problem raises :class:`CheckpointError` naming the file."""
+    path = checkpoint_path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {str(path)!r}")
     try:
@@ -49,11 +62,18 @@ def load_checkpoint(path: str | Path, *, modules: dict, optimizers: dict, expect
         raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or not a checkpoint: {e}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{str(path)!r} is not a guidedog checkpoint (format {FORMAT})")
-    for key, value in expect.items():
+    for key, value in (expect or {}).items():
         if state["meta"].get(key) != value:
             raise CheckpointError(
                 f"checkpoint {str(path)!r} was written for {key}={state['meta'].get(key)!r}, not {value!r}"
             )
+    if modules or optimizers:
+        restore_state(state, modules or {}, optimizers or {}, path)
+    return state
+
+
+def restore_state(state: dict, modules: dict, optimizers: dict, path: str | Path = "checkpoint") -> None:
+    """Load the state dicts of ``state`` into ``modules`` and ``optimizers`` (in place)."""
     missing = set(modules) - set(state["modules"])
     if missing:
         raise CheckpointError(f"checkpoint {str(path)!r} lacks modules {sorted(missing)}")
@@ -65,6 +85,5 @@ def load_checkpoint(path: str | Path, *, modules: dict, optimizers: dict, expect
                 opt.load_state_dict(state["optimizers"][key])
     except (RuntimeError, ValueError, KeyError) as e:
         raise CheckpointError(f"checkpoint {str(path)!r} does not fit this model (sizes changed?): {e}") from None
-    torch.set_rng_state(state["rng"]["torch"])
-    random.setstate(state["rng"]["python"])
-    return state["counters"]
+
+

@@ -17,8 +17,8 @@ def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) 
     distribution is the fixed start, with :class:`~guidedog.envs.EpisodeStatistics`).
 
     Sub-env ``i`` plays episodes ``i, i + N, ...``; each finished episode's statistics are kept. Returns
-    success rate, SPL, mean and median steps (median over successes), collisions and falls per episode, mean
-    return. ``frames_hook(td)``, if given, sees every step's tensordict (e.g. to render a GIF).
+    success rate, collision-free success rate, SPL, mean and median steps (median over successes), collisions,
+    falls and timeouts per episode, mean return. ``frames_hook(td)``, if given, sees every step's tensordict (e.g. to render a GIF).
     """
     n = env.batch_size[0]
     results: list[dict] = []
@@ -47,15 +47,17 @@ def summarise(results: list[dict], route_length: float) -> dict:
     success = arr["reached_goal"] > 0.5
     shortest = shortest_route(arr["start_distance"], route_length)
     spl = success * shortest / np.maximum(shortest, arr["path_length"])
+    collision_free = success & (arr["collisions"] == 0)
     return {
         "episodes": len(results),
         "success_rate": float(success.mean()),
+        "collision_free_success_rate": float(collision_free.mean()),
         "spl": float(spl.mean()),
         "return": float(arr["return"].mean()),
         "steps": float(arr["steps"].mean()),
         "median_steps_to_goal": float(np.median(arr["steps"][success])) if success.any() else float("nan"),
         "collisions": float(arr["collisions"].mean()),
-        "falls": float(arr["fell"].mean()),
-        "timeouts": float(arr["timed_out"].mean()),
+        "fell": float(arr["fell"].mean()),
+        "timed_out": float(arr["timed_out"].mean()),
         "min_clearance": float(arr["min_clearance"].mean()),
     }

@@ -1,28 +1,15 @@
-"""Training plots of one run from its episode records (the thesis's per-run figures)."""
+"""Training plots of one run from its episode records (the thesis's per-run figures), read by
+:func:`guidedog.logging.read_columns`."""
 
 from __future__ import annotations
 
-import csv
 import warnings
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
-
-def load_records(path: str | Path) -> dict[str, np.ndarray]:
-    """episodes.csv as a dict of float arrays (non-numeric columns kept as strings)."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return {}
-    out = {}
-    for key in rows[0]:
-        values = [r[key] for r in rows]
-        try:
-            out[key] = np.array([float(v) if v not in ("", "None", "nan") else np.nan for v in values])
-        except ValueError:
-            out[key] = np.array(values)
-    return out
+from guidedog.logging.records import read_columns
 
 
 def trailing_windows(values: np.ndarray, window: int) -> np.ndarray:
@@ -44,15 +31,10 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
 
 def plot_training(records_path: str | Path, out_dir: str | Path, window: int = 50) -> list[Path]:
     """Reward, steps (goal-reached marked), success rate and collisions per episode; PNG files written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rec = load_records(records_path)
+    rec = read_columns(records_path)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if not rec or len(rec.get("episode", [])) == 0:
+    if len(rec.get("episode", [])) == 0:
         return []
     ep = rec["episode"]
     window = max(1, min(window, len(ep) // 5 or 1))
@@ -65,7 +47,8 @@ def plot_training(records_path: str | Path, out_dir: str | Path, window: int = 5
     }
     written = []
     for name, (title, values, marks) in figures.items():
-        fig, ax = plt.subplots(figsize=(6, 3.2))
+        fig = Figure(figsize=(6, 3.2))  # no pyplot: no global backend switch, no figure manager to close
+        ax = fig.subplots()
         if name != "success":
             ax.plot(ep, values, color="tab:blue", alpha=0.25, lw=0.8, label="raw")
         ax.plot(ep, smooth(values, window), color="tab:blue", lw=1.8, label=f"mean of {window}")
@@ -78,6 +61,5 @@ def plot_training(records_path: str | Path, out_dir: str | Path, window: int = 5
         ax.legend(fontsize=7)
         path = out_dir / f"{name}.png"
         fig.savefig(path, dpi=110, bbox_inches="tight")
-        plt.close(fig)
         written.append(path)
     return written

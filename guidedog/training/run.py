@@ -1,262 +1,163 @@
-"""A training run: its folder, envs, logger, episode records, progress bar, evaluation and checkpoints.
+"""One training run from a config: its folder, envs, the algorithm's parts, the hooks, and resume.
 
-Both loops (:mod:`~guidedog.training.off_policy`, :mod:`~guidedog.training.on_policy`) drive a :class:`Run`;
-everything a run writes goes to its folder: ``config.json``, ``episodes.csv`` (one row per finished
-training episode, flushed as it ends), ``metrics`` (the logger's), ``evaluations.csv``, ``checkpoints/``
-(``last.pt``, ``best.pt`` by greedy success), ``plots/``, ``greedy.gif``, ``trajectory.png`` and
-``summary.json``.
+``train("ppo", layout="simple")`` builds a :class:`~guidedog.training.trainer.Trainer` with the default hooks
+(curriculum, records, progress, evaluation, your hooks, checkpoint, logger, summary), trains, and returns the
+summary. ``resume=<run folder>`` continues the run saved there: its own ``config.json`` (only the budget keys may
+change), its last checkpoint, and its records cut back to that checkpoint.
 """
 
 from __future__ import annotations
 
-import csv
-import json
-import math
-import time
-from collections import deque
+import dataclasses
+import functools
+from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
-from torchrl.envs import Compose, TransformedEnv
+from tensordict.nn import TensorDictSequential
 
+from guidedog.algorithms import Algorithm, get_algorithm
 from guidedog.algorithms.common import curriculum_probability
-from guidedog.config import save_config, to_dict
-from guidedog.envs import Layout, make_env, resolve_layout
-from guidedog.training.checkpoint import load_checkpoint, save_checkpoint
-from guidedog.training.evaluation import evaluate
+from guidedog.config import BUDGET_KEYS, ConfigError, apply_overrides, to_dict
+from guidedog.envs import resolve_layout
+from guidedog.logging import make_logger
+from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
+from guidedog.training.envs import EVAL_SEED_OFFSET, build_env, uses_curriculum
+from guidedog.training.hooks import (
+    CheckpointHook,
+    CurriculumHook,
+    EvaluationHook,
+    Hook,
+    LoggerHook,
+    ProgressHook,
+    RecordsHook,
+    ResetProbability,
+    SummaryHook,
+)
+from guidedog.training.run_folder import RunFolder, RunFolderError
+from guidedog.training.trainer import Trainer
+from guidedog.training.updaters import make_updater
 
-EVAL_SEED_OFFSET = 10_000  # evaluation pedestrians never share streams with training envs
-
-
-def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
-              training: bool = False) -> TransformedEnv:
-    """The batched env with the algorithm's transforms; ``curriculum`` enables curriculum starts (training only) and
-    ``training`` applies ``train_time_limit`` (evaluation episodes always get the full ``time_limit``)."""
-    cells = {"route": "route", "free": "band"}  # "band" with the default band: every reachable free cell
-    if cfg.curriculum_cells not in cells:
-        raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
-    reset = {"mode": cells[cfg.curriculum_cells], "probability": curriculum_probability(cfg, 0)} if curriculum else None
-    time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
-    base = make_env(layout, num_envs=num_envs, seed=seed, time_limit=time_limit, reset=reset)
-    return TransformedEnv(base, Compose(*algorithm.transforms(cfg, layout)))
-
-
-class Run:
-    """Shared machinery of one training run (see the module docstring for what it writes)."""
-
-    def __init__(self, cfg, algorithm):
-        from guidedog.logging import EpisodeRecorder, make_logger
-
-        self.cfg, self.algorithm = cfg, algorithm
-        if cfg.num_envs < 1 or cfg.total_frames < 1 or cfg.eval_episodes < 1:
-            raise ValueError("num_envs, total_frames and eval_episodes must be positive")
-        if cfg.train_time_limit < 0:
-            raise ValueError(f"train_time_limit must be >= 0 (0: time_limit), got {cfg.train_time_limit}")
-        self.layout = resolve_layout(cfg.layout)
-        self.resume_from = Path(cfg.resume) if cfg.resume else None
-        default_dir = Path("runs") / f"{cfg.algorithm}_{self.layout.name}_s{cfg.seed}"
-        if cfg.run_dir:
-            self.dir = Path(cfg.run_dir)
-        elif self.resume_from is not None:
-            self.dir = self.resume_from if self.resume_from.is_dir() else self.resume_from.parent.parent
-        else:
-            self.dir = default_dir
-        if self.resume_from is None and (self.dir / "episodes.csv").exists():
-            raise FileExistsError(
-                f"run folder {str(self.dir)!r} already holds a run: pass resume={self.dir} to continue it or "
-                f"run_dir=... for a new one (nothing was overwritten)"
-            )
-        self.dir.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, self.dir / "config.json")
-        torch.manual_seed(cfg.seed)
-        torch.set_num_threads(1)
-        self.route_length = self.layout.shortest_path_length()
-        self.curriculum = cfg.curriculum_start > 0 or cfg.curriculum_end > 0
-        self.env = build_env(cfg, algorithm, self.layout, cfg.num_envs, cfg.seed, self.curriculum, training=True)
-        self.eval_env = build_env(cfg, algorithm, self.layout, min(cfg.eval_episodes, 16),
-                                  cfg.seed + EVAL_SEED_OFFSET, curriculum=False)
-        self.logger = make_logger(cfg.logger, self.dir, exp_name="metrics", config=to_dict(cfg))
-        self.recorder = EpisodeRecorder(self.dir / "episodes.csv", cfg.algorithm, self.layout.name, cfg.seed,
-                                        self.route_length)
-        self.frames = 0
-        self.best = {"success_rate": -1.0, "return": -math.inf}
-        self.next_eval = cfg.eval_every if cfg.eval_every > 0 else cfg.total_frames
-        self.recent = deque(maxlen=100)
-        self.started = time.time()
-        self.evaluations: list[dict] = []
-        self.eval_seconds = 0.0  # time spent in greedy evaluation (benchmarks subtract it)
-        self._bar = None
-
-    # ------------------------------------------------------------------ resume / checkpoints
-    def meta(self) -> dict:
-        return {"algorithm": self.cfg.algorithm, "layout": self.layout.name}
-
-    def restore(self, parts) -> None:
-        if self.resume_from is None:
-            return
-        counters = load_checkpoint(self.resume_from, modules=parts.modules,
-                                   optimizers={"optimizer": getattr(parts, "optimizer", None)}, expect=self.meta())
-        self.frames = int(counters["frames"])
-        self.best = counters["best"]
-        self.next_eval = int(counters["next_eval"])
-        print(f"resumed {self.dir} at {self.frames} frames")
-
-    def checkpoint(self, parts, name: str = "last.pt") -> None:
-        save_checkpoint(self.dir / "checkpoints" / name, modules=parts.modules,
-                        optimizers={"optimizer": getattr(parts, "optimizer", None)},
-                        counters={"frames": self.frames, "best": self.best, "next_eval": self.next_eval},
-                        meta=self.meta())
-
-    # ------------------------------------------------------------------ per batch
-    @property
-    def remaining_frames(self) -> int:
-        return max(self.cfg.total_frames - self.frames, 0)
-
-    @property
-    def done(self) -> bool:
-        """The frame budget is spent, or the episode budget (``max_episodes``) is."""
-        episodes_spent = self.cfg.max_episodes > 0 and self.recorder.episodes >= self.cfg.max_episodes
-        return self.remaining_frames == 0 or episodes_spent
-
-    def start(self, parts, init_random_frames: int = 0):
-        """Restore from ``resume`` if asked, then the collector for the frames still to go (None when done)."""
-        from guidedog.collectors import make_collector
-
-        self.restore(parts)
-        if self.done:
-            return None
-        fpb = parts.frames_per_batch
-        if fpb % self.cfg.num_envs:
-            raise ValueError(f"frames_per_batch ({fpb}) must be a multiple of num_envs ({self.cfg.num_envs})")
-        whole_batches = -(-self.remaining_frames // fpb) * fpb  # TorchRL collects whole batches anyway
-        return make_collector(self.env, parts.policy, frames_per_batch=fpb, total_frames=whole_batches,
-                              init_random_frames=init_random_frames)
-
-    def progress(self):
-        from tqdm import tqdm
-
-        self._bar = tqdm(total=self.cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True,
-                         disable=not self.cfg.progress, desc=f"{self.cfg.algorithm} {self.layout.name}")
-        return self._bar
-
-    def after_collect(self, batch, schedule: dict) -> list[dict]:
-        """Count frames, record finished episodes, anneal the curriculum; returns the new episode rows."""
-        n = batch.numel()
-        self.frames += n
-        rows = self.recorder.add_batch(batch, self.frames, epsilon=schedule.get("epsilon"),
-                                       lr=schedule.get("lr"), entropy=schedule.get("entropy"))
-        self.recent.extend(rows)
-        if self.curriculum:
-            self.env.base_env.reset_distribution.probability = curriculum_probability(self.cfg, self.frames)
-        if self._bar is not None:
-            self._bar.update(n)
-            if self.recent:
-                self._bar.set_postfix(episodes=self.recorder.episodes,
-                                      success=f"{np.mean([r['reached_goal'] for r in self.recent]):.0%}",
-                                      ret=f"{np.mean([r['return'] for r in self.recent]):.1f}")
-        return rows
-
-    def after_update(self, parts, metrics: dict, schedule: dict) -> None:
-        """Log one metrics dict, evaluate and checkpoint when due."""
-        from guidedog.logging import log_metrics
-
-        if self.recent:
-            metrics["train/success_rate_100"] = float(np.mean([r["reached_goal"] for r in self.recent]))
-            metrics["train/return_100"] = float(np.mean([r["return"] for r in self.recent]))
-        metrics.update({f"train/{k}": v for k, v in schedule.items() if v is not None})
-        metrics["train/episodes"] = self.recorder.episodes
-        metrics["train/frames_per_second"] = self.frames / max(time.time() - self.started, 1e-9)
-        if self.curriculum:
-            metrics["train/curriculum_probability"] = self.env.base_env.reset_distribution.probability
-        if self.frames >= self.next_eval or self.done:
-            metrics.update({f"eval/{k}": v for k, v in self.evaluate(parts).items()})
-            self.next_eval = self.frames + (self.cfg.eval_every if self.cfg.eval_every > 0 else self.remaining_frames)
-            self.checkpoint(parts)
-        log_metrics(self.logger, metrics, self.frames)
-
-    def evaluate(self, parts) -> dict:
-        t0 = time.time()
-        result = evaluate(self.eval_env, parts.greedy, self.cfg.eval_episodes, self.route_length)
-        self.eval_seconds += time.time() - t0
-        result["frames"] = self.frames
-        result["wall_seconds"] = round(time.time() - self.started, 1)
-        self.evaluations.append(result)
-        self._append_evaluation(result)
-        key = (result["success_rate"], result["return"])
-        if key > (self.best["success_rate"], self.best["return"]):
-            self.best = {"success_rate": result["success_rate"], "return": result["return"], "frames": self.frames}
-            self.checkpoint(parts, "best.pt")
-        if self._bar is not None:
-            self._bar.write(f"[eval @ {self.frames} frames] success {result['success_rate']:.0%}, "
-                            f"SPL {result['spl']:.2f}, steps {result['steps']:.0f}, "
-                            f"collisions {result['collisions']:.1f}, return {result['return']:.1f}")
-        return result
-
-    def _append_evaluation(self, result: dict) -> None:
-        path = self.dir / "evaluations.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(result))
-            if new:
-                writer.writeheader()
-            writer.writerow(result)
-
-    # ------------------------------------------------------------------ end
-    def finish(self, parts) -> dict:
-        """Final checkpoint, plots, media and the summary (printed and saved)."""
-        if self._bar is not None:
-            self._bar.close()
-        self.checkpoint(parts)
-        from guidedog.training.report import write_run_outputs
-
-        final = self.evaluations[-1] if self.evaluations else self.evaluate(parts)
-        summary = {
-            "algorithm": self.cfg.algorithm, "layout": self.layout.name, "seed": self.cfg.seed,
-            "frames": self.frames, "episodes": self.recorder.episodes,
-            "wall_seconds": round(time.time() - self.started, 1),
-            "final_greedy_eval": final, "best_greedy_eval": self.best, "run_dir": str(self.dir),
-        }
-        summary.update(write_run_outputs(self, parts))
-        (self.dir / "summary.json").write_text(json.dumps(strict_json(summary), indent=2) + "\n")
-        self.recorder.close()
-        self.logger_close()
-        print(format_summary(summary))
-        return summary
-
-    def logger_close(self) -> None:
-        close = getattr(self.logger, "close", None) or getattr(getattr(self.logger, "experiment", None), "finish",
-                                                               None)
-        if callable(close):
-            try:
-                close()
-            except Exception:  # noqa: BLE001 - a logger failing to close must not lose the summary
-                pass
+NOT_COMPARED = ("resume", "run_dir")  # where the run lives, not what it computes
 
 
-def strict_json(value):
-    """NaN and infinities as null (strict JSON), numpy scalars as floats."""
-    if isinstance(value, dict):
-        return {k: strict_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [strict_json(v) for v in value]
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
+def default_run_dir(cfg) -> Path:
+    return Path("runs") / f"{cfg.algorithm}_{resolve_layout(cfg.layout).name}_s{cfg.seed}"
 
 
-def format_summary(summary: dict) -> str:
-    e = summary["final_greedy_eval"]
-    lines = [
-        f"\n{summary['algorithm']} on {summary['layout']} (seed {summary['seed']}): {summary['frames']} frames, "
-        f"{summary['episodes']} training episodes, {summary['wall_seconds']:.0f} s",
-        f"greedy policy from the fixed start over {e.get('episodes', 0)} episodes: "
-        f"success {e.get('success_rate', float('nan')):.0%}, SPL {e.get('spl', float('nan')):.2f}, "
-        f"median steps to goal {e.get('median_steps_to_goal', float('nan')):.0f}, "
-        f"collisions/episode {e.get('collisions', float('nan')):.2f}, falls/episode {e.get('falls', float('nan')):.2f}",
-        f"best greedy success {summary['best_greedy_eval'].get('success_rate', float('nan')):.0%} "
-        f"(checkpoints/best.pt); run folder: {summary['run_dir']}",
+def resolve_config(algorithm: Algorithm, base, overrides: dict):
+    """``base`` with ``overrides`` for a new run; for ``resume=FOLDER`` the folder's saved config with only the
+    budget keys of ``overrides`` applied (any other override that differs from the saved run is an error)."""
+    cfg = apply_overrides(base, overrides)
+    if cfg.algorithm != algorithm.name:
+        cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
+    if not cfg.resume:
+        return cfg
+    path = Path(cfg.resume)
+    if path.is_file() and path.parent.name == "checkpoints":
+        path = path.parent.parent
+    saved = RunFolder(path).read_config(algorithm.config_cls) if (path / "config.json").is_file() else None
+    if saved is None:
+        raise RunFolderError(f"resume={cfg.resume}: no run there (no config.json)")
+    for key in overrides:
+        if key in BUDGET_KEYS or key in NOT_COMPARED:
+            continue
+        if getattr(cfg, key) != getattr(saved, key):
+            raise ConfigError(f"resume: {key}={getattr(cfg, key)!r} differs from the saved run's "
+                              f"{getattr(saved, key)!r}; only {', '.join(BUDGET_KEYS)} may change on resume")
+    if cfg.run_dir and Path(cfg.run_dir).resolve() != path.resolve():
+        raise ConfigError(f"resume={cfg.resume} with run_dir={cfg.run_dir}: a resumed run stays in its folder")
+    budget = {k: getattr(cfg, k) for k in BUDGET_KEYS if k in overrides}
+    return dataclasses.replace(saved, **budget, resume=str(path), run_dir=str(path))
+
+
+def make_trainer(cfg, algorithm: Algorithm | None = None, hooks: Sequence[Hook] = ()) -> tuple[Trainer, RunFolder]:
+    """The trainer of a run (resumed from its checkpoint when ``cfg.resume``) and its locked folder."""
+    algorithm = algorithm or get_algorithm(cfg.algorithm)
+    layout = resolve_layout(cfg.layout)
+    folder = RunFolder.open(cfg.resume) if cfg.resume else RunFolder.create(cfg.run_dir or default_run_dir(cfg), cfg)
+    try:
+        return _assemble(cfg, algorithm, layout, folder, hooks), folder
+    except BaseException:
+        folder.unlock()
+        raise
+
+
+def _assemble(cfg, algorithm: Algorithm, layout, folder: RunFolder, user_hooks: Sequence[Hook]) -> Trainer:
+    torch.manual_seed(cfg.seed)
+    curriculum = uses_curriculum(cfg)
+    make_train_env = functools.partial(build_env, cfg, algorithm, layout, cfg.num_envs, cfg.seed, curriculum,
+                                       training=True)
+    env = make_train_env()
+    eval_env = build_env(cfg, algorithm, layout, min(cfg.eval_episodes, 16), cfg.seed + EVAL_SEED_OFFSET,
+                         curriculum=False)
+    parts = algorithm.build(cfg, env)
+    if parts.frames_per_batch % cfg.num_envs:
+        raise ConfigError(f"frames_per_batch ({parts.frames_per_batch}) must be a multiple of num_envs "
+                          f"({cfg.num_envs})")
+    policy, hooks = parts.policy, []
+    if curriculum:
+        reset_probability = ResetProbability(curriculum_probability(cfg, 0))
+        policy = TensorDictSequential(reset_probability, parts.policy)
+        hooks.append(CurriculumHook(reset_probability, functools.partial(curriculum_probability, cfg)))
+    route_length = layout.shortest_path_length()
+    info = {"algorithm": cfg.algorithm, "layout": layout.name, "seed": cfg.seed}
+    media_env = (functools.partial(build_env, cfg, algorithm, layout, 1, cfg.seed + EVAL_SEED_OFFSET, False)
+                 if cfg.media else None)
+    hooks += [
+        RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length),
+        ProgressHook(f"{cfg.algorithm} {layout.name}", enabled=cfg.progress),
+        EvaluationHook(eval_env, parts.greedy, cfg.eval_episodes, cfg.eval_every, route_length,
+                       folder.path / "evaluations.csv"),
+        *user_hooks,
+        CheckpointHook(folder.path / "checkpoints"),
+        LoggerHook(make_logger(cfg.logger, folder.path, exp_name="metrics", config=to_dict(cfg))),
+        SummaryHook(folder.path, info, layout, parts.greedy, cfg.time_limit, media_env),
     ]
-    return "\n".join(lines)
+    optimizer = getattr(parts, "optimizer", None)
+    trainer = Trainer(make_train_env if cfg.num_workers > 1 else env, policy, make_updater(algorithm.family, parts),
+                      total_frames=cfg.total_frames, max_episodes=cfg.max_episodes, hooks=hooks,
+                      modules=parts.modules, optimizers={"optimizer": optimizer} if optimizer is not None else {},
+                      meta={"algorithm": cfg.algorithm, "layout": layout.name}, run_dir=folder.path,
+                      num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None, seed=cfg.seed)
+    if cfg.num_workers > 1:
+        env.close()
+    if cfg.resume:
+        _restore(trainer, folder)
+    return trainer
+
+
+def _restore(trainer: Trainer, folder: RunFolder) -> None:
+    """The last checkpoint (if one was written), then records cut back to it."""
+    path = checkpoint_path(folder.path)
+    if path.is_file():
+        state = load_checkpoint(path, expect=trainer.meta)
+        trainer.load_state_dict(state, path)
+    moved = folder.cut_back(trainer.episodes, trainer.frames)
+    aside = ", ".join(f"{n} rows of {name}" for name, n in moved.items() if n)
+    print(f"resumed {folder.path} at {trainer.frames} frames, {trainer.episodes} episodes"
+          + (f" ({aside} written after that checkpoint moved to *.after_checkpoint.csv)" if aside else ""))
+
+
+def train(algorithm: str | Algorithm, config=None, *, hooks: Sequence[Hook] = (), **overrides) -> dict:
+    """Train a registered algorithm (a name or an :class:`~guidedog.algorithms.Algorithm`) and return the run
+    summary. ``config`` defaults to the algorithm's default config; ``overrides`` are applied on top; ``hooks``
+    join the default ones (after evaluation, before checkpoint and logger)."""
+    algo = get_algorithm(algorithm) if isinstance(algorithm, str) else algorithm
+    if config is not None:  # a whole config: every key that differs from the defaults counts as chosen
+        defaults = algo.default_config()
+        chosen = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+                  if getattr(config, f.name) != getattr(defaults, f.name)}
+        overrides = {**chosen, **overrides}
+    return run_config(algo, algo.default_config(), overrides, hooks)
+
+
+def run_config(algo: Algorithm, base, overrides: dict, hooks: Sequence[Hook] = ()) -> dict:
+    """Resolve ``base`` + ``overrides`` (resume included), train, release the folder; the summary."""
+    cfg = resolve_config(algo, base, overrides)
+    trainer, folder = make_trainer(cfg, algo, hooks)
+    try:
+        trainer.fit()
+    finally:
+        folder.unlock()
+    return trainer.hook_named("summary").summary

@@ -1,0 +1,29 @@
+"""The envs of a run: the training env (curriculum starts, training time limit) and the evaluation env."""
+
+from __future__ import annotations
+
+from torchrl.envs import Compose, TransformedEnv
+
+from guidedog.algorithms.common import curriculum_probability
+from guidedog.envs import Layout, make_env
+
+EVAL_SEED_OFFSET = 10_000  # evaluation pedestrians never share streams with training envs
+CURRICULUM_CELLS = {"route": "route", "free": "band"}  # "band" with the default band: every reachable free cell
+
+
+def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
+              training: bool = False) -> TransformedEnv:
+    """The batched env with the algorithm's transforms; ``curriculum`` enables curriculum starts (training only,
+    starting at the schedule's frame-0 probability) and ``training`` applies ``train_time_limit`` (evaluation
+    episodes always get the full ``time_limit``)."""
+    if cfg.curriculum_cells not in CURRICULUM_CELLS:
+        raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
+    reset = ({"mode": CURRICULUM_CELLS[cfg.curriculum_cells], "probability": curriculum_probability(cfg, 0)}
+             if curriculum else None)
+    time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
+    base = make_env(layout, num_envs=num_envs, seed=seed, time_limit=time_limit, reset=reset)
+    return TransformedEnv(base, Compose(*algorithm.transforms(cfg, layout)))
+
+
+def uses_curriculum(cfg) -> bool:
+    return cfg.curriculum_start > 0 or cfg.curriculum_end > 0

@@ -1,0 +1,13 @@
+"""The hooks every run uses, one concept per file; users add their own :class:`Hook` subclasses beside them."""
+
+from guidedog.training.hooks.checkpoint import CheckpointHook
+from guidedog.training.hooks.curriculum import RESET_PROBABILITY, CurriculumHook, ResetProbability
+from guidedog.training.hooks.evaluation import EvaluationHook
+from guidedog.training.hooks.logger import LoggerHook
+from guidedog.training.hooks.progress import ProgressHook
+from guidedog.training.hooks.records import RecordsHook
+from guidedog.training.hooks.summary import SummaryHook, format_summary
+from guidedog.training.trainer import Hook
+
+__all__ = ["RESET_PROBABILITY", "CheckpointHook", "CurriculumHook", "EvaluationHook", "Hook", "LoggerHook",
+           "ProgressHook", "RecordsHook", "ResetProbability", "SummaryHook", "format_summary"]

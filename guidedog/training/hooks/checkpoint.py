@@ -1,0 +1,25 @@
+"""Checkpoints as a hook: ``last.pt`` after every evaluation and at the end, ``best.pt`` when it improved."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from guidedog.training.trainer import Hook, Trainer
+
+
+class CheckpointHook(Hook):
+    """Writes into ``folder`` (``checkpoints/``). Put it after the evaluation hook, whose result it follows."""
+
+    name = "checkpoint"
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+
+    def on_update(self, trainer: Trainer) -> None:
+        if "evaluation" in trainer.state:
+            if trainer.state.get("improved"):
+                trainer.save(self.folder / "best.pt")
+            trainer.save(self.folder / "last.pt")
+
+    def on_end(self, trainer: Trainer) -> None:
+        trainer.save(self.folder / "last.pt")

@@ -1,0 +1,122 @@
+"""What one training iteration does with a collected batch, per algorithm family.
+
+The :class:`~guidedog.training.trainer.Trainer` loop is the same for everyone; an updater turns an algorithm's
+parts (:mod:`guidedog.algorithms.parts`) into ``schedule(batch, frames)`` (time-dependent values, set before
+the batch is counted) and ``update(batch, frames) -> metrics``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from guidedog.algorithms.parts import OffPolicyParts, OnPolicyParts
+from guidedog.collectors import make_replay_buffer
+
+
+def _parameters(optimizer: torch.optim.Optimizer) -> list:
+    return [p for g in optimizer.param_groups for p in g["params"]]
+
+
+class OnPolicyUpdater:
+    """Advantages (GAE) on the fresh batch, then ``epochs`` passes of shuffled minibatch updates."""
+
+    def __init__(self, parts: OnPolicyParts):
+        self.parts = parts
+        self.frames_per_batch = parts.frames_per_batch
+        self.entropy: float | None = None  # the last update's mean entropy, recorded with the next batch
+
+    def init_random_frames(self, frames: int) -> int:
+        return 0
+
+    def schedule(self, batch, frames: int) -> dict:
+        schedule = self.parts.schedules(frames) if self.parts.schedules else {}
+        schedule["entropy"] = self.entropy
+        return schedule
+
+    def update(self, batch, frames: int) -> dict:
+        parts = self.parts
+        params = _parameters(parts.optimizer)
+        with torch.no_grad():
+            parts.advantage(batch)
+        flat = batch.reshape(-1)
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(parts.epochs):
+            for idx in torch.randperm(flat.numel()).split(parts.minibatch_size):
+                loss_td = parts.loss(flat[idx])
+                total = sum(v for k, v in loss_td.items() if k.startswith("loss"))
+                parts.optimizer.zero_grad()
+                total.backward()
+                if parts.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(params, parts.grad_clip)
+                parts.optimizer.step()
+                for k, v in loss_td.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
+                count += 1
+        metrics = {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
+        self.entropy = metrics.get("train/entropy")
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"entropy": self.entropy}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.entropy = state.get("entropy")
+
+
+class OffPolicyUpdater:
+    """TD updates: on the fresh batch (online), and/or on minibatches replayed from a buffer."""
+
+    def __init__(self, parts: OffPolicyParts):
+        self.parts = parts
+        self.frames_per_batch = parts.frames_per_batch
+        self.replay = make_replay_buffer(parts.replay_size, parts.batch_size) if parts.replay_size else None
+
+    def init_random_frames(self, frames: int) -> int:
+        return max(self.parts.learning_starts - frames, 0)
+
+    def schedule(self, batch, frames: int) -> dict:
+        if self.parts.exploration is not None:
+            self.parts.exploration.step(batch.numel())
+        return self.parts.schedules(frames) if self.parts.schedules else {}
+
+    def _gradient_step(self, batch) -> dict:
+        parts = self.parts
+        loss_td = parts.loss(batch)
+        losses = {k: v for k, v in loss_td.items() if k.startswith("loss")}
+        if parts.optimizer is not None:
+            total = sum(v for v in losses.values() if v.requires_grad)
+            parts.optimizer.zero_grad()
+            total.backward()
+            if parts.grad_clip:
+                torch.nn.utils.clip_grad_norm_(_parameters(parts.optimizer), parts.grad_clip)
+            parts.optimizer.step()
+        if parts.target_updater is not None:
+            parts.target_updater.step()
+        return {f"train/{k}": float(v.detach().mean()) for k, v in loss_td.items() if v.numel() > 0}
+
+    def update(self, batch, frames: int) -> dict:
+        parts = self.parts
+        metrics: dict = {}
+        flat = batch.reshape(-1)
+        if self.replay is None or parts.online_update:
+            metrics = self._gradient_step(flat)
+        if self.replay is not None:
+            self.replay.extend(flat.select(*parts.replay_keys) if parts.replay_keys else flat)
+            if frames >= parts.learning_starts:
+                for _ in range(parts.updates_per_batch):
+                    metrics = self._gradient_step(self.replay.sample())
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {}  # the replay buffer is not saved yet: a resumed off-policy run refills it
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+def make_updater(family: str, parts):
+    """The updater of an algorithm family ("on_policy" | "off_policy")."""
+    updaters = {"on_policy": OnPolicyUpdater, "off_policy": OffPolicyUpdater}
+    if family not in updaters:
+        raise ValueError(f"unknown algorithm family {family!r}; known: {sorted(updaters)}")
+    return updaters[family](parts)
