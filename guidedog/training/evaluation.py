@@ -18,7 +18,8 @@ def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) 
 
     Sub-env ``i`` plays episodes ``i, i + N, ...``; each finished episode's statistics are kept. Returns
     success rate, collision-free success rate, SPL, mean and median steps (median over successes), collisions,
-    falls and timeouts per episode, mean return. ``frames_hook(td)``, if given, sees every step's tensordict (e.g. to render a GIF).
+    falls and timeouts per episode, mean return. ``frames_hook(td)``, if given, sees every step's tensordict
+    (e.g. to render a GIF).
     """
     n = env.batch_size[0]
     results: list[dict] = []

@@ -156,7 +156,7 @@ class Trainer:
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items() if o is not None},
             "updater": self.updater.state_dict(),
             "hooks": {h.key: h.state_dict() for h in self.hooks},
-            "rng": {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()},
+            "rng": {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()},  # noqa: NPY002 - the global one,
         }
 
     def save(self, path: str | Path) -> None:
@@ -177,4 +177,4 @@ class Trainer:
         torch.set_rng_state(rng["torch"])
         random.setstate(rng["python"])
         if "numpy" in rng:
-            np.random.set_state(rng["numpy"])
+            np.random.set_state(rng["numpy"])  # noqa: NPY002 - libraries draw from the global one
