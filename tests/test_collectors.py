@@ -4,6 +4,10 @@ hand-made batches with known answers. No physics; wandb runs offline in a temp f
 from __future__ import annotations
 
 import csv
+import dataclasses
+import enum
+import importlib.util
+import json
 import math
 import os
 from pathlib import Path
@@ -14,21 +18,29 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector, RandomPolicy
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 
 from guidedog.collectors import make_collector, make_replay_buffer
+from guidedog.envs.simulator import EVENT_KEYS
+from guidedog.envs.transforms import EpisodeStatistics
 from guidedog.logging import (
+    COLUMN_TYPES,
     COLUMNS,
     EpisodeRecorder,
     RecordsError,
     as_columns,
     log_metrics,
     make_logger,
+    read_columns,
     read_records,
     spl,
+    to_jsonable,
 )
 
-EVENTS = ("collision", "fell", "reached_goal", "timeout")
+# the world's own event keys, so the mock stays in step with EpisodeStatistics' defaults (the time-out event is
+# being renamed from "timeout" to "timed_out", the records' column name)
+TIMED_OUT = "timed_out" if "timed_out" in EVENT_KEYS else "timeout"
+EVENTS = ("collision", "fell", "reached_goal", TIMED_OUT)
 STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance")
 
 
@@ -80,7 +92,7 @@ class MockEnv(EnvBase):
         self.t = self.t + 1
         done = self.t >= self.length
         goal = done & (torch.arange(len(done)) == 0)
-        out = self._observe(collision=action == 1, reached_goal=goal, timeout=done & ~goal)
+        out = self._observe(collision=action == 1, reached_goal=goal, **{TIMED_OUT: done & ~goal})
         out["reward"] = torch.where(goal, 10.0, -1.0)[..., None]
         out["done"] = done[..., None]
         out["terminated"] = done[..., None]
@@ -124,11 +136,12 @@ def test_multi_sync_collector_two_workers():
     try:
         assert isinstance(collector, MultiSyncCollector)
         batches = list(collector)
-        assert len(batches) == 2
-        for batch in batches:
-            assert batch.batch_size == torch.Size([2, 2, 2])  # [workers, N, T]
-            assert batch.numel() == 8
-            assert ("next", "done") in batch.keys(include_nested=True)
+        assert len(batches) == 2 and all(b.batch_size == torch.Size([2, 2, 2]) for b in batches)  # [workers, N, T]
+        # every worker steps its own env copy: steps 1-2, then 3-4; sub-env 0 ends after 3 steps, sub-env 1 after 4
+        assert not batches[0]["next", "done"].any()
+        ends = torch.tensor([[True, False], [False, True]])
+        assert all(torch.equal(batches[1]["next", "done"][w, ..., 0], ends) for w in range(2))
+        assert batches[1]["next", "observation"][0, :, :, 1].tolist() == [[3.0, 1.0], [3.0, 4.0]]  # t after reset
     finally:
         collector.shutdown()
 
@@ -171,8 +184,6 @@ def test_unknown_logger_kind_names_the_valid_kinds(tmp_path):
 
 
 def test_missing_backend_package_says_what_to_install(tmp_path, monkeypatch):
-    import importlib.util
-
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
     with pytest.raises(ImportError, match="pip install wandb"):
@@ -180,8 +191,6 @@ def test_missing_backend_package_says_what_to_install(tmp_path, monkeypatch):
 
 
 def test_dataclass_config_is_flattened_for_csv(tmp_path):
-    import dataclasses
-
     @dataclasses.dataclass
     class Config:
         lr: float = 1e-3
@@ -209,7 +218,7 @@ def test_csv_logger_writes_metrics_and_config(tmp_path):
 
 def test_tensorboard_logger_writes_an_event_file(tmp_path):
     pytest.importorskip("tensorboard")
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # optional: skipped above
 
     logger = make_logger("tensorboard", tmp_path, exp_name="exp", config=CONFIG)
     log_metrics(logger, {"train/return": 1.5, "train/steps": 7}, step=3)
@@ -359,10 +368,6 @@ def test_recorder_header_mismatch_raises(tmp_path):
 
 def test_collector_batches_feed_the_recorder(tmp_path):
     """End to end: the mock env + EpisodeStatistics through the collector factory into the recorder."""
-    from torchrl.envs import TransformedEnv
-
-    from guidedog.envs.transforms import EpisodeStatistics
-
     env = TransformedEnv(MockEnv(), EpisodeStatistics())
     forward = lambda td: td.set("action", torch.zeros(td.batch_size, dtype=torch.int64))  # noqa: E731
     collector = make_collector(env, forward, frames_per_batch=16, total_frames=16)
@@ -377,3 +382,63 @@ def test_collector_batches_feed_the_recorder(tmp_path):
     goal = [r for r in rows if r["reached_goal"]]
     assert all(r["path_length"] == 1.5 and r["spl"] == pytest.approx(1.0 / 1.5) for r in goal)
     assert all(r["return"] == 8.0 for r in goal) and all(r["min_clearance"] == 1.5 for r in rows)
+
+
+def test_read_columns_types_each_column_once(tmp_path):
+    path = tmp_path / "episodes.csv"
+    with EpisodeRecorder(path, "ppo", "simple", 3, route_length=4.0) as rec:
+        rec.add_episode({"return": 1.5, "steps": 9, "reached_goal": 1, "path_length": 4.0}, frames=9, lr=1e-3)
+        rec.add_episode({"return": -2.0, "steps": 4, "fell": 1}, frames=13)
+    cols = read_columns(path)
+    assert list(cols) == list(COLUMNS)
+    for name, column in cols.items():  # str columns str, numbers float64 (NaN fits), as COLUMN_TYPES says
+        assert column.dtype.kind == ("U" if COLUMN_TYPES[name] is str else "f"), name
+    assert cols["layout"].tolist() == ["simple"] * 2 and cols["steps"].tolist() == [9.0, 4.0]
+    assert math.isnan(cols["fell"][0]) and cols["fell"][1] == 1.0  # not given: empty, not 0
+    assert cols["lr"][0] == 1e-3 and math.isnan(cols["lr"][1]) and cols["spl"].tolist()[0] == 1.0
+    rows = read_records(path)  # the same read as rows: int columns int, empty cells NaN
+    assert rows[0]["steps"] == 9 and type(rows[0]["steps"]) is int and type(rows[0]["seed"]) is int
+    assert math.isnan(rows[0]["fell"]) and type(rows[1]["fell"]) is int and rows[1]["return"] == -2.0
+    for name in COLUMNS:  # rows and columns agree cell by cell
+        for row, cell in zip(rows, cols[name].tolist()):
+            assert row[name] == cell or (math.isnan(row[name]) and math.isnan(cell)), name
+    np.testing.assert_equal(as_columns(rows), cols)
+
+
+def test_read_columns_keeps_unknown_columns_and_rejects_non_numbers(tmp_path):
+    path = tmp_path / "newer.csv"
+    path.write_text("algorithm,episode,return,note\nq,1,2.5,first\nq,2,,second\n")
+    cols = read_columns(path)
+    assert cols["note"].tolist() == ["first", "second"] and cols["episode"].tolist() == [1.0, 2.0]
+    assert math.isnan(cols["return"][1])
+    assert [r["note"] for r in read_records(path)] == ["first", "second"]
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    assert read_records(empty) == [] and all(len(v) == 0 for v in read_columns(empty).values())
+    bad = tmp_path / "bad.csv"
+    bad.write_text("algorithm,episode,return\nq,1,lots\n")
+    with pytest.raises(RecordsError, match="'return'"):
+        read_columns(bad)
+
+
+def test_to_jsonable_makes_strict_json():
+    class Kind(enum.Enum):
+        A = "a"
+
+    @dataclasses.dataclass
+    class Point:
+        x: float
+        where: Path
+
+    value = {"nan": math.nan, "inf": -math.inf, "f32": np.float32(0.5), "i64": np.int64(3), "b": np.bool_(True),
+             "arr": np.array([[1.0, np.nan]]), "t": torch.tensor([2, 3]), "tuple": (1, (2.0, None)), 7: "int key",
+             "path": Path("runs/x"), "kind": Kind.A, "point": Point(math.nan, Path("p")), "set": {3, 1, 2}}
+    out = to_jsonable(value)
+    assert out == {"nan": None, "inf": None, "f32": 0.5, "i64": 3, "b": True, "arr": [[1.0, None]], "t": [2, 3],
+                   "tuple": [1, [2.0, None]], "7": "int key", "path": "runs/x", "kind": "a",
+                   "point": {"x": None, "where": "p"}, "set": [1, 2, 3]}
+    assert type(out["i64"]) is int and type(out["b"]) is bool and type(out["f32"]) is float
+    assert json.loads(json.dumps(out, allow_nan=False)) == out
+    with pytest.raises(TypeError, match="type 'object'"):
+        to_jsonable({"x": object()})
+    assert to_jsonable({"x": object}, default=lambda v: v.__name__) == {"x": "object"}

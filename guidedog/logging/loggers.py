@@ -18,6 +18,8 @@ from typing import Any
 
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
 
+from guidedog.logging.jsonable import to_jsonable
+
 __all__ = ["LOGGER_KINDS", "log_metrics", "make_logger"]
 
 LOGGER_KINDS = ("csv", "tensorboard", "wandb")
@@ -77,7 +79,7 @@ def make_logger(
                 os.environ["WANDB_MODE"] = previous
     if params:
         if kind == "wandb":
-            logger.log_hparams(_jsonable(params))
+            logger.log_hparams(to_jsonable(params, default=str))
         else:
             logger.log_hparams(_flat_scalars(params))
     return logger
@@ -124,20 +126,6 @@ def _to_dict(config: Any) -> dict[str, Any]:
     if isinstance(config, Mapping):
         return dict(config)
     raise TypeError(f"config must be a mapping or a dataclass instance, got {type(config).__name__}")
-
-
-def _jsonable(value: Any) -> Any:
-    """Nested dicts/lists of JSON-friendly values (paths, tuples, enums, ... made plain) for wandb's config."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        value = dataclasses.asdict(value)
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | set | frozenset):
-        return [_jsonable(v) for v in value]
-    if value is None or isinstance(value, bool | int | float | str):
-        return value
-    number = _scalar(value)
-    return number if number is not None else str(value)
 
 
 def _flat_scalars(params: Mapping[str, Any], prefix: str = "") -> dict[str, bool | int | float | str]:

@@ -6,6 +6,10 @@ CSV is readable by anything, survives a killed process (each row is flushed) and
 
 The episode values come from :class:`guidedog.envs.EpisodeStatistics`: at a step where ("next", "done") is
 True, ("next", "episode", name) holds the finished episode's totals.
+
+One writer (:class:`EpisodeRecorder`) and one reader (:func:`read_columns`, one array per column, what plots and
+statistics use; :func:`read_records`, the same read as typed row dicts); the columns and their types are
+defined once, in :data:`COLUMNS` and :data:`COLUMN_TYPES`.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["COLUMNS", "EpisodeRecorder", "RecordsError", "as_columns", "read_records", "shortest_route", "spl"]
+__all__ = ["COLUMNS", "COLUMN_TYPES", "FLOAT_COLUMNS", "INT_COLUMNS", "STR_COLUMNS", "EpisodeRecorder", "RecordsError",
+           "as_columns", "read_columns", "read_records", "shortest_route", "spl"]
 
 STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance",
          "start_distance")
@@ -31,12 +36,18 @@ COLUMNS = (
     "return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "spl", "min_clearance",
     "start_distance", "epsilon", "lr", "entropy",
 )  # fmt: skip
-_STR_COLUMNS = frozenset({"algorithm", "layout"})
-_INT_COLUMNS = frozenset({"seed", "episode", "frames", "steps", "collisions", "fell", "reached_goal", "timed_out"})
+#: The one definition of the columns' types, used by the writer and by every reader of episodes.csv.
+STR_COLUMNS = ("algorithm", "layout")
+INT_COLUMNS = ("seed", "episode", "frames", "steps", "collisions", "fell", "reached_goal", "timed_out")
+FLOAT_COLUMNS = tuple(name for name in COLUMNS if name not in STR_COLUMNS and name not in INT_COLUMNS)
+COLUMN_TYPES: dict[str, type] = {
+    **dict.fromkeys(STR_COLUMNS, str), **dict.fromkeys(INT_COLUMNS, int), **dict.fromkeys(FLOAT_COLUMNS, float),
+}
 
 
 class RecordsError(ValueError):
-    """An episode-records file that cannot be appended to safely (e.g. written with other columns)."""
+    """An episode-records file that cannot be appended to or read safely (written with other columns; a cell that
+    is not a number in a number column)."""
 
 
 def shortest_route(start_distance, route_length: float):
@@ -179,7 +190,7 @@ class EpisodeRecorder:
         }
         for name in STATS:
             value = float(stats[name])
-            row[name] = _as_int(value) if name in _INT_COLUMNS else value
+            row[name] = _as_int(value) if COLUMN_TYPES[name] is int else value
         route = float(shortest_route(float(stats["start_distance"]), self.route_length))
         row["spl"] = spl(stats["reached_goal"], stats["path_length"], route)
         row.update(extras)
@@ -196,24 +207,23 @@ class EpisodeRecorder:
         """(last episode number, whether a header must be written, whether the file lacks a final newline)."""
         if not self.path.exists() or self.path.stat().st_size == 0:
             return 0, True, False
-        with open(self.path, newline="", encoding="utf-8") as f:
-            text = f.read()
-        rows = list(csv.reader(text.splitlines()))
-        header = tuple(rows[0]) if rows else ()
-        if header != COLUMNS:
+        header, rows, _ = _read_table(self.path)
+        if tuple(header or ()) != COLUMNS:
             raise RecordsError(
-                f"{self.path} has the columns {list(header)}, not the {list(COLUMNS)} this version writes; "
+                f"{self.path} has the columns {list(header or ())}, not the {list(COLUMNS)} this version writes; "
                 "appending would corrupt it. Use another path (or move the old file away)."
             )
         last = 0
-        for row in reversed(rows[1:]):
-            if len(row) == len(COLUMNS):
-                try:
-                    last = int(row[COLUMNS.index("episode")])
-                    break
-                except ValueError:
-                    continue
-        return last, False, not text.endswith(("\n", "\r"))
+        for fields in reversed(rows):
+            try:
+                last = int(float(fields[COLUMNS.index("episode")]))
+                break
+            except ValueError:
+                continue
+        with open(self.path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            ends_with_newline = f.read(1) in (b"\n", b"\r")
+        return last, False, not ends_with_newline
 
     @staticmethod
     def _time_dim(td: TensorDictBase) -> int:
@@ -237,19 +247,56 @@ class EpisodeRecorder:
         return f"EpisodeRecorder({str(self.path)!r}, episodes={self.episodes})"
 
 
-def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The rows of an episode-records CSV as dicts, typed like :meth:`EpisodeRecorder.add_batch`'s rows.
+def read_columns(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """An episode-records CSV as one numpy array per column of its header, typed by :data:`COLUMN_TYPES`.
 
-    Known columns are converted (names -> str, counts -> int, the rest -> float; empty cells -> NaN); unknown
-    columns stay strings, so older or newer files are still readable. Rows with the wrong number of fields (a
-    write cut short by a killed process) are skipped with a warning.
+    :data:`STR_COLUMNS` (and columns this version does not know, so older or newer files stay readable) are
+    ``str`` arrays; :data:`INT_COLUMNS` and :data:`FLOAT_COLUMNS` are float64 arrays, an empty cell NaN (the int
+    columns hold whole numbers; float64 so that a missing count stays NaN instead of becoming 0). Rows with the
+    wrong number of fields (a write cut short by a killed process) are skipped with a warning; a cell that is not
+    a number in a number column is a :class:`RecordsError`. A file without a header gives empty arrays of
+    :data:`COLUMNS`.
     """
-    path = Path(path)
+    return _columns(Path(path), stacklevel=3)
+
+
+def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The rows of an episode-records CSV as dicts, typed like :meth:`EpisodeRecorder.add_batch`'s rows: str
+    columns str, int columns int, float columns float, empty cells NaN (the same reader as :func:`read_columns`)."""
+    columns = _columns(Path(path), stacklevel=3)
+    values = []
+    for name, column in columns.items():
+        cells = column.tolist()
+        if COLUMN_TYPES.get(name) is int:  # whole numbers as int; NaN (empty) and anything else stay floats
+            cells = [int(v) if math.isfinite(v) and v == int(v) else v for v in cells]
+        values.append(cells)
+    names = list(columns)
+    return [dict(zip(names, row)) for row in zip(*values)]
+
+
+def as_columns(rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+    """Rows (e.g. :meth:`EpisodeRecorder.add_batch`'s) -> one numpy array per column, typed as
+    :func:`read_columns` types them (numbers as float64 so NaN fits; str columns as str arrays)."""
+    if not rows:
+        return _empty_columns(COLUMNS)
+    out = {}
+    for name in rows[0]:
+        values = [row[name] for row in rows]
+        kind = COLUMN_TYPES.get(name)
+        if kind is str or (kind is None and any(isinstance(v, str) for v in values)):
+            out[name] = np.array(values, dtype=str)
+        else:
+            out[name] = np.array(values, dtype=np.float64)
+    return out
+
+
+def _read_table(path: Path) -> tuple[list[str] | None, list[list[str]], int]:
+    """(header or None for an empty file, the rows with as many fields as the header, number of others)."""
     with open(path, newline="", encoding="utf-8") as f:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None:
-            return []
+            return None, [], 0
         rows, bad = [], 0
         for fields in reader:
             if not fields:
@@ -257,24 +304,32 @@ def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
             if len(fields) != len(header):
                 bad += 1
                 continue
-            rows.append({name: _parse(name, value) for name, value in zip(header, fields)})
+            rows.append(fields)
+    return header, rows, bad
+
+
+def _columns(path: Path, stacklevel: int) -> dict[str, np.ndarray]:
+    header, rows, bad = _read_table(path)
     if bad:
-        warnings.warn(f"{path}: skipped {bad} malformed row(s)", stacklevel=2)
-    return rows
-
-
-def as_columns(rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
-    """Rows -> one numpy array per column (numbers as float64 so NaN fits; names as str arrays)."""
-    if not rows:
-        return {name: np.array([], dtype=str if name in _STR_COLUMNS else np.float64) for name in COLUMNS}
-    out = {}
-    for name in rows[0]:
-        values = [row[name] for row in rows]
-        if name in _STR_COLUMNS or any(isinstance(v, str) for v in values):
-            out[name] = np.array(values, dtype=str)
-        else:
-            out[name] = np.array(values, dtype=np.float64)
+        warnings.warn(f"{path}: skipped {bad} malformed row(s)", stacklevel=stacklevel)
+    if header is None:
+        return _empty_columns(COLUMNS)
+    cells = np.array(rows, dtype=str).reshape(len(rows), len(header))
+    out: dict[str, np.ndarray] = {}
+    for j, name in enumerate(header):
+        column = cells[:, j]
+        if COLUMN_TYPES.get(name, str) is str:
+            out[name] = column
+            continue
+        try:
+            out[name] = np.where(column == "", "nan", column).astype(np.float64)
+        except ValueError:
+            raise RecordsError(f"{path}: column {name!r} holds a cell that is not a number") from None
     return out
+
+
+def _empty_columns(names: Sequence[str]) -> dict[str, np.ndarray]:
+    return {name: np.array([], dtype=str if COLUMN_TYPES.get(name, str) is str else np.float64) for name in names}
 
 
 # ---------------------------------------------------------------------------------------------------- cells
@@ -303,16 +358,3 @@ def _format(value: Any) -> str:
     if math.isnan(value):
         return ""
     return repr(value)
-
-
-def _parse(name: str, cell: str) -> Any:
-    if name in _STR_COLUMNS:
-        return cell
-    if name in COLUMNS:
-        if cell == "":
-            return math.nan
-        number = float(cell)
-        if name in _INT_COLUMNS and math.isfinite(number) and number == int(number):
-            return int(number)
-        return number
-    return cell
