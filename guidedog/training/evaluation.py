@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
 import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from guidedog.algorithms import get_algorithm
+from guidedog.envs import resolve_layout
+from guidedog.logging import to_jsonable
 from guidedog.logging.records import shortest_route
+from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
+from guidedog.training.envs import EVAL_SEED_OFFSET, build_env
+from guidedog.training.run_folder import RunFolder, RunFolderError
 
 EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length",
                 "min_clearance", "start_distance")
@@ -62,3 +72,62 @@ def summarise(results: list[dict], route_length: float) -> dict:
         "timed_out": float(arr["timed_out"].mean()),
         "min_clearance": float(arr["min_clearance"].mean()),
     }
+
+
+@dataclass
+class LoadedRun:
+    """A run's config and algorithm, its greedy policy restored from a checkpoint, on a fresh env."""
+
+    cfg: object
+    algorithm: object
+    layout: object
+    env: object
+    parts: object
+    state: dict
+    seed: int
+
+
+def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
+             num_envs: int = 1) -> LoadedRun:
+    """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
+    saw) and parts from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed``
+    defaults to the run's seed + 20000: streams no training or periodic evaluation used."""
+    folder = RunFolder(run_dir)
+    if not folder.config_path.is_file():
+        raise RunFolderError(f"{str(run_dir)!r} is not a run folder (no config.json)")
+    if checkpoint not in ("last", "best"):
+        raise ValueError(f"checkpoint must be 'last' or 'best', got {checkpoint!r}")
+    algorithm = get_algorithm(json.loads(folder.config_path.read_text()).get("algorithm", ""))
+    cfg = folder.read_config(algorithm.config_cls)
+    world = resolve_layout(layout or cfg.layout)
+    seed = cfg.seed + 2 * EVAL_SEED_OFFSET if seed is None else int(seed)
+    env = build_env(cfg, algorithm, world, num_envs, seed, curriculum=False)
+    try:
+        parts = algorithm.build(cfg, env)
+        state = load_checkpoint(checkpoint_path(folder.path, checkpoint), modules=parts.modules,
+                                expect={"algorithm": cfg.algorithm})
+    except BaseException:
+        env.close()
+        raise
+    return LoadedRun(cfg, algorithm, world, env, parts, state, seed)
+
+
+def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 100, layout: str | None = None,
+                 seed: int | None = None, num_envs: int = 25) -> dict:
+    """``episodes`` greedy episodes from the fixed start of a run's restored policy (see :func:`load_run`);
+    the result is also written to ``<run_dir>/eval/<layout>_<checkpoint>_s<seed>.json``."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs))
+    try:
+        result = evaluate(run.env, run.parts.greedy, episodes, run.layout.shortest_path_length())
+    finally:
+        run.env.close()
+    result = {"run_dir": str(run_dir), "algorithm": run.cfg.algorithm, "trained_on": run.cfg.layout,
+              "layout": run.layout.name, "checkpoint": checkpoint, "frames": run.state["counters"]["frames"],
+              "seed": run.seed, **result}
+    out = Path(run_dir) / "eval" / f"{run.layout.name}_{checkpoint}_s{run.seed}.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
+    result["json"] = str(out)
+    return result

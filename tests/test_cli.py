@@ -1,0 +1,84 @@
+"""The `guidedog` command and the recipes: user errors are one line, eval and render of a trained run work."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from guidedog.cli import main
+from guidedog.training import train
+from guidedog.training.run_folder import RunFolder
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(layout="simple", num_envs=4, time_limit=12, eval_episodes=1, progress=False, media=False)
+
+
+@pytest.fixture(scope="module")
+def q_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("q_run")
+    train("q", total_frames=64, run_dir=str(folder), **TINY)
+    return folder
+
+
+def test_user_errors_are_one_line_through_a_subprocess(q_run, tmp_path):
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "config.json").write_text((q_run / "config.json").read_text())
+    (corrupt / "checkpoints").mkdir()
+    (corrupt / "checkpoints" / "last.pt").write_bytes(b"\x00not a checkpoint")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    (locked / "config.json").write_text((q_run / "config.json").read_text())
+    holder = RunFolder(locked)
+    holder.lock()
+    recipe = [sys.executable, str(ROOT / "recipes" / "ppo_dynamic.py")]
+    cli = [sys.executable, "-m", "guidedog.cli"]
+    cases = {
+        "num_envs": (recipe + ["num_envs=0"], "config key 'num_envs': must be >= 1, got 0"),
+        "logger": (recipe + ["logger=foo"], "config key 'logger': expected one of csv | tensorboard | wandb"),
+        "frames": (cli + ["train", "dqn", "total_frames=-5"], "config key 'total_frames': must be >= 1, got -5"),
+        "key": (cli + ["train", "q", "totl_frames=5"], "unknown config key 'totl_frames'; did you mean total_frames"),
+        "algorithm": (cli + ["train", "dqm"], "unknown algorithm 'dqm'; did you mean dqn"),
+        "layout": (recipe + ["layout=nowhere", f"run_dir={tmp_path / 'x'}"], "nowhere"),
+        "checkpoint": (cli + ["eval", str(corrupt)], "is corrupt or not a checkpoint"),
+        "not a run": (cli + ["eval", str(tmp_path / "missing")], "is not a run folder"),
+        "occupied": (cli + ["train", "q", f"run_dir={q_run}"], "already holds a run: pass resume="),
+        "locked": (cli + ["train", "q", f"resume={locked}"], "is locked: another process"),
+        "resume key": (cli + ["train", "q", f"resume={q_run}", "alpha=0.5"], "alpha=0.5 differs from the saved run"),
+    }
+    env = {k: v for k, v in os.environ.items() if k != "GUIDEDOG_DEBUG"}
+    procs = {name: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                    cwd=tmp_path) for name, (cmd, _) in cases.items()}
+    try:
+        for name, proc in procs.items():
+            out, err = proc.communicate(timeout=240)
+            lines = [line for line in err.strip().splitlines() if line.strip()]
+            assert proc.returncode == 1, (name, out, err)
+            assert "Traceback" not in err, (name, err)
+            assert lines[-1].startswith("error: ") and cases[name][1] in lines[-1], (name, err)
+    finally:
+        holder.unlock()
+    assert json.loads((q_run / "config.json").read_text())["total_frames"] == 64  # never rewritten
+
+
+def test_eval_of_a_run_on_a_layout_it_never_saw(q_run, capsys):
+    main(["eval", str(q_run), "layout=dynamic", "episodes=3", "seed=5"])
+    printed = capsys.readouterr().out
+    assert "evaluated on            dynamic" in printed and "collision-free success" in printed
+    result = json.loads((q_run / "eval" / "dynamic_last_s5.json").read_text())
+    assert result["trained_on"] == "simple" and result["layout"] == "dynamic" and result["episodes"] == 3
+    assert result["frames"] == 64 and result["steps"] <= 12
+    with pytest.raises(SystemExit, match="config key 'checkpoint': expected one of last | best"):
+        main(["eval", str(q_run), "checkpoint=first"])
+
+
+def test_render_writes_a_video(q_run, tmp_path):
+    out = tmp_path / "episode.gif"
+    main(["render", str(q_run), f"out={out}", "size=64"])
+    import imageio.v3 as iio
+
+    frames = iio.imread(out, index=None)
+    assert frames.shape[1:3] == (64, 64) and 2 <= len(frames) <= 13  # reset frame + at most 12 steps
