@@ -4,18 +4,19 @@ to end on a tiny budget (resume, restart, failure isolation, fail-fast errors)."
 import importlib.util
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
 
+from guidedog.algorithms import get_algorithm
 from guidedog.analysis import statistics as st
+from guidedog.analysis.figures import band, rolling_median, trailing_mean
 from guidedog.analysis.report import markdown_to_html, write_report
 from guidedog.analysis.study import StudyConfig, StudyError, execute, plan, run_study
-from guidedog.logging.records import EpisodeRecorder
 from guidedog.config import parse_cli
+from guidedog.logging import EpisodeRecorder, to_jsonable
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -89,15 +90,114 @@ def test_small_samples_say_so():
     assert math.isnan(st.describe([1.0])["ci_low"])
 
 
+def test_welch_is_scipys_and_matches_the_welch_satterthwaite_formula():
+    x, y = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 4.0, 7.0, 9.0, 12.0])
+    w = st.welch(x, y)
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)  # the textbook formulas, computed independently
+    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
+    t = (x.mean() - y.mean()) / math.sqrt(vx + vy)
+    half = stats.t.ppf(0.975, df) * math.sqrt(vx + vy)
+    assert w["df"] == pytest.approx(df) and w["df"] == pytest.approx(5.0143, abs=1e-4)
+    assert w["t"] == pytest.approx(t) and w["p"] == pytest.approx(2 * stats.t.sf(abs(t), df))
+    assert (w["ci_low"], w["ci_high"]) == pytest.approx((x.mean() - y.mean() - half, x.mean() - y.mean() + half))
+    assert w["ci_low"] < 0 < w["ci_high"] and w["p"] > 0.05  # the CI covers 0 exactly when p > 0.05
+    one_constant = st.welch([1.0, 1.0, 1.0], [2.0, 4.0, 7.0])  # Welch is defined when one group has spread
+    assert one_constant["df"] == pytest.approx(2.0) and math.isfinite(one_constant["p"])
+
+
+def test_describe_ci_is_the_t_interval():
+    d = st.describe([1.0, 2.0, 3.0, 4.0, 5.0])  # mean 3, SD sqrt(2.5), t(0.975, 4) = 2.776445
+    assert d["n"] == 5 and d["mean"] == 3.0 and d["sd"] == pytest.approx(math.sqrt(2.5))
+    assert (d["ci_low"], d["ci_high"]) == pytest.approx((1.036757, 4.963243), abs=1e-6)
+    same = st.describe([0.9, 0.9, 0.9])  # every seed equal: a point, not an unknown
+    assert (same["ci_low"], same["ci_high"]) == (0.9, 0.9)
+    assert st.describe([1.0, math.nan, 3.0])["n"] == 2
+
+
+def test_band_matches_describe_column_by_column():
+    rng = np.random.default_rng(5)
+    matrix = rng.normal(size=(4, 6))
+    matrix[0, 1] = matrix[1:, 2] = np.nan  # column 1: 3 seeds, column 2: one seed
+    matrix[:, 3] = 2.0  # no spread
+    mean, low, high = band(matrix)
+    for j in range(matrix.shape[1]):
+        d = st.describe(matrix[:, j])
+        assert mean[j] == pytest.approx(d["mean"])
+        if d["n"] < 2:
+            assert math.isnan(low[j]) and math.isnan(high[j])
+        else:
+            assert (low[j], high[j]) == pytest.approx((d["ci_low"], d["ci_high"]))
+    assert low[3] == high[3] == 2.0
+
+
+def test_iqm_is_rliables_trimmed_mean():
+    rng = np.random.default_rng(6)
+    for n in range(1, 10):  # the vectorised replicate IQM trims exactly as scipy's trim_mean(x, 0.25)
+        rows = rng.normal(size=(50, n))
+        np.testing.assert_allclose(st._iqm_rows(rows), stats.trim_mean(rows, 0.25, axis=1))
+    strata = [rng.normal(0, 1, 5), rng.normal(4, 1, 7)]  # rliable: trim_mean over all runs of all tasks
+    assert st.iqm_ci(strata, reps=10)["iqm"] == pytest.approx(stats.trim_mean(np.concatenate(strata), 0.25))
+
+
+def test_iqm_bootstrap_ci_agrees_with_scipy_and_rliables_stratified_bootstrap():
+    rng = np.random.default_rng(7)
+    x = rng.normal(3, 1, 12)
+    ours = st.iqm_ci(x, reps=20_000, seed=0)
+    ref = stats.bootstrap((x,), lambda s, axis: stats.trim_mean(s, 0.25, axis=axis), n_resamples=20_000,
+                          method="percentile", confidence_level=0.95, random_state=np.random.default_rng(1))
+    width = ref.confidence_interval.high - ref.confidence_interval.low
+    assert ours["ci_low"] == pytest.approx(ref.confidence_interval.low, abs=0.05 * width)
+    assert ours["ci_high"] == pytest.approx(ref.confidence_interval.high, abs=0.05 * width)
+    # two strata of unequal size: rliable's StratifiedBootstrap (runs drawn within each task) as a plain loop
+    strata = [rng.normal(0, 1, 6), rng.normal(4, 1, 9)]
+    draw = np.random.default_rng(2)
+    loop = [stats.trim_mean(np.concatenate([s[draw.integers(0, len(s), len(s))] for s in strata]), 0.25)
+            for _ in range(20_000)]
+    lo, hi = np.quantile(loop, [0.025, 0.975])
+    ours = st.iqm_ci(strata, reps=20_000, seed=3)
+    assert (ours["ci_low"], ours["ci_high"]) == pytest.approx((lo, hi), abs=0.05 * (hi - lo))
+    unstratified = np.quantile(st._iqm_rows(np.concatenate(strata)[draw.integers(0, 15, (20_000, 15))]),
+                               [0.025, 0.975])
+    assert np.ptp(unstratified) > 1.2 * (hi - lo)  # stratifying matters here: the pooled bootstrap is wider
+
+
+def test_probability_of_improvement_is_mann_whitney_u_over_nm():
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        x, y = rng.integers(0, 5, 6).astype(float), rng.integers(0, 5, 4).astype(float)  # ties on purpose
+        u = stats.mannwhitneyu(x, y).statistic
+        assert st.probability_of_improvement(x, y) == pytest.approx(u / 24)
+        assert st.probability_of_improvement(x, y, higher_is_better=False) == pytest.approx(
+            stats.mannwhitneyu(y, x).statistic / 24)
+    assert st.probability_of_improvement([1.0, 2.0], [1.0, 2.0]) == 0.5  # rliable: identical samples give 0.5
+    # the bootstrap CI: rliable's StratifiedIndependentBootstrap (X and Y resampled apart, within each task)
+    xs, ys = [rng.normal(1, 1, 5), rng.normal(0, 1, 8)], [rng.normal(0, 1, 6), rng.normal(0, 1, 8)]
+    draw = np.random.default_rng(4)
+    loop = [np.mean([st.probability_of_improvement(x[draw.integers(0, len(x), len(x))],
+                                                   y[draw.integers(0, len(y), len(y))]) for x, y in zip(xs, ys)])
+            for _ in range(5000)]
+    lo, hi = np.quantile(loop, [0.025, 0.975])
+    ours = st.poi_ci(xs, ys, reps=20_000, seed=5)
+    assert ours["p"] == pytest.approx(np.mean([st.probability_of_improvement(x, y) for x, y in zip(xs, ys)]))
+    assert (ours["ci_low"], ours["ci_high"]) == pytest.approx((lo, hi), abs=0.05)
+
+
 def test_run_metrics_use_the_last_episodes_window():
     rec = {"episode": np.arange(1, 11), "frames": np.arange(1, 11) * 10.0, "return": np.r_[np.zeros(5), np.ones(5)],
            "steps": np.full(10, 7.0), "reached_goal": np.r_[np.zeros(5), np.ones(5)], "spl": np.full(10, 0.5),
-           "collisions": np.zeros(10), "fell": np.zeros(10)}
+           "collisions": np.zeros(10), "fell": np.zeros(10), "timed_out": np.r_[np.ones(5), np.zeros(5)]}
     run = {"algorithm": "q", "layout": "simple", "seed": 0, "records": rec, "summary": None}
     last = st.run_metrics(run, last=5)
     assert last["return"] == 1.0 and last["success_rate"] == 1.0 and last["window"] == "last 5 of 10 episodes"
+    assert last["timed_out"] == 0.0 and st.run_metrics(run, last=0)["timed_out"] == 0.5
     whole = st.run_metrics(run, last=0)
     assert whole["return"] == 0.5 and whole["window"] == "all 10 episodes" and math.isnan(whole["eval_success_rate"])
+    assert math.isnan(whole["eval_fell"]) and whole["fell"] == 0.0
+    run["summary"] = {"final_greedy_eval": {"episodes": 10, "success_rate": 0.9, "fell": 0.1, "timed_out": 0.0}}
+    assert st.run_metrics(run)["eval_fell"] == 0.1 and st.run_metrics(run)["eval_timed_out"] == 0.0
+    run["summary"] = {"final_greedy_eval": {"episodes": 10, "success_rate": 0.9, "falls": 0.2, "timeouts": 0.3}}
+    old = st.run_metrics(run)  # a run folder written before the keys were named like the records' columns
+    assert old["eval_fell"] == 0.2 and old["eval_timed_out"] == 0.3
 
 
 # ---------------------------------------------------------------------------------------------------- fake study
@@ -117,7 +217,7 @@ def fake_run(folder: Path, algo: str, layout: str, seed: int, level: float, rng,
                             frames, epsilon=max(0.05, 1 - k / episodes), lr=1e-3,
                             entropy=1.2 - k / episodes if algo == "ppo" else None)
     final = {"episodes": 10, "success_rate": min(1.0, level / 4), "spl": 0.5, "return": level, "steps": 30.0,
-             "median_steps_to_goal": 28.0, "collisions": 0.2, "falls": 0.0}
+             "median_steps_to_goal": 28.0, "collisions": 0.2, "fell": 0.1 * seed, "timed_out": 0.0}
     (folder / "summary.json").write_text(json.dumps({"algorithm": algo, "layout": layout, "seed": seed,
                                                      "frames": frames, "episodes": episodes,
                                                      "final_greedy_eval": final}))
@@ -139,7 +239,6 @@ def fake_study(tmp_path):
 
 
 def test_analysis_figures_and_report_from_a_fake_study(fake_study):
-    t0 = time.time()
     paths = write_report(fake_study)
     md = Path(paths["md"]).read_text()
     page = Path(paths["html"]).read_text()
@@ -157,7 +256,10 @@ def test_analysis_figures_and_report_from_a_fake_study(fake_study):
             assert f"{stem}_{x}.png" in figures and f"{stem}_{x}.svg" in figures
     assert {"fig9_reward_box.png", "fig10_steps_box.svg"} <= set(figures)
     assert md.count("![") == 12 and "figures/fig4_reward_episodes.png" in md
-    assert page.startswith("<!DOCTYPE html>") and "<table>" in page and page.count("data:image/png;base64,") == 12
+    assert page.startswith("<!DOCTYPE html>") and page.count("data:image/png;base64,") == 12
+    assert page.count("<table>") == md.count("\n|---") == 4 and "<th>falls / episode</th>" in page
+    assert "<ul>\n<li>On simple, DQN's mean return per episode is lower (worse) than PPO's" in page  # nested
+    assert "difference 95% CI [" in md  # Welch's CI of the difference, from scipy
     analysis = st.analyse(fake_study, last=20, reps=200)
     assert analysis["algorithms"] == ["dqn", "ppo"] and analysis["layouts"] == ["dynamic", "simple"]
     assert {r["status"] for r in analysis["runs"]} == {"finished", "failed", "unfinished"}
@@ -167,27 +269,39 @@ def test_analysis_figures_and_report_from_a_fake_study(fake_study):
     assert "success_rate" in analysis["pooled"]
     box = {(r["layout"], r["algorithm"]): r for r in analysis["episodes"]}
     assert box[("simple", "ppo")]["return"]["n"] == 3 * 20
-    json.dumps(st.to_jsonable(analysis), allow_nan=False)
-    assert time.time() - t0 < 40
+    fell = {(r["layout"], r["algorithm"], r["seed"]): r["eval_fell"] for r in analysis["seed_rows"]}
+    assert fell[("simple", "ppo", 2)] == pytest.approx(0.2)  # summary.json's "fell" reaches the seed table
+    assert analysis["summary"]["simple"]["ppo"]["eval_fell"]["mean"] == pytest.approx(0.1)
+    public = {k: v for k, v in analysis.items() if not k.startswith("_")}
+    back = json.loads(json.dumps(to_jsonable(public), allow_nan=False))
+    assert back["seed_rows"][0]["window"] == "last 20 of 60 episodes" and back["summary"]["simple"]["ppo"]["spl"]
 
 
-def test_vectorised_smoothing_matches_plots_smooth():
-    from guidedog.analysis.figures import rolling_median, trailing_mean
-    from guidedog.training.plots import smooth
-
-    x = np.random.default_rng(4).normal(size=500)
+def test_trailing_mean_and_median_match_a_plain_loop():
+    x = np.random.default_rng(4).normal(size=300)
     x[::7], x[100:180] = np.nan, np.nan
     for window in (1, 5, 50):
-        np.testing.assert_allclose(trailing_mean(x, window), smooth(x, window), equal_nan=True)
+        windows = [x[max(0, i - window + 1):i + 1] for i in range(len(x))]
+        finite = [w[np.isfinite(w)] for w in windows]
+        np.testing.assert_allclose(trailing_mean(x, window), [w.mean() if len(w) else np.nan for w in finite])
+        np.testing.assert_allclose(rolling_median(x, window), [np.median(w) if len(w) else np.nan for w in finite])
     assert rolling_median(np.array([1.0, 9.0, 2.0, np.nan]), 3).tolist() == [1.0, 5.0, 2.0, 5.5]
 
 
-def test_markdown_converter_handles_the_report_subset(tmp_path):
-    page = markdown_to_html("# T\n\npara `a<b` **bold**\n\n- one\n  - two\n- three\n\n| x | y |\n|---|---|\n| 1 | 2 |\n"
-                            "\n```json\n{\"k\": 1}\n```\n", base=tmp_path)
+def test_markdown_page_renders_the_report_subset_and_embeds_pngs(tmp_path):
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "a.png").write_bytes(b"\x89PNG fake")
+    text = ("# T\n\npara `a<b` **bold**, p < 0.05\n\n- one\n    - two\n- three\n\n| x | y |\n|---|---|\n| 1 | 2 |\n"
+            "\n```json\n{\"k\": 1}\n```\n\n![fig](figures/a.png)\n\n![gone](figures/missing.png)\n")
+    page = markdown_to_html(text, base=tmp_path, title="a <title>")
+    assert page.startswith("<!DOCTYPE html>") and "<title>a &lt;title&gt;</title>" in page
     assert "<h1>T</h1>" in page and "<code>a&lt;b</code>" in page and "<strong>bold</strong>" in page
-    assert page.count("<ul>") == 2 and page.count("</ul>") == 2 and "<td>2</td>" in page
-    assert "{&quot;k&quot;: 1}" in page or '{"k": 1}' in page
+    assert "p &lt; 0.05" in page
+    assert page.count("<ul>") == 2 and page.index("<li>two</li>") < page.index("</ul>")  # nested in "one"
+    assert "<table>" in page and "<th>x</th>" in page and "<td>2</td>" in page and "|---|" not in page
+    assert "<pre><code" in page and "{&quot;k&quot;: 1}" in page
+    assert "data:image/png;base64," + __import__("base64").b64encode(b"\x89PNG fake").decode() in page
+    assert 'src="figures/missing.png"' in page  # a missing file stays a link
 
 
 # ---------------------------------------------------------------------------------------------------- runner
@@ -231,14 +345,13 @@ def test_runner_end_to_end_resumes_and_restarts(tmp_path):
 
 def test_bad_grids_fail_fast(tmp_path):
     out = tmp_path / "never"
-    t0 = time.time()
     with pytest.raises(StudyError, match="unknown algorithm.*'dqnn'.*registered: .*dqn"):
         run_study(StudyConfig(algorithms=["q", "dqnn"], out=str(out)), log=lambda *_: None)
     with pytest.raises(StudyError, match="unknown config key 'num_env'"):
         run_study(StudyConfig(algorithms=["q"], overrides=["num_env=4"], out=str(out)), log=lambda *_: None)
     with pytest.raises(StudyError, match="name no registered algorithm"):
         run_study(StudyConfig(algorithms=["q"], overrides=["pppo.epochs=4"], out=str(out)), log=lambda *_: None)
-    assert not out.exists() and time.time() - t0 < 10
+    assert not out.exists()
 
 
 def test_scoped_overrides_and_list_values():
@@ -249,8 +362,6 @@ def test_scoped_overrides_and_list_values():
     budget = plan(StudyConfig(algorithms=["q"], layouts=["simple", "dynamic"], seeds=2, episodes=7, out="runs/x"))
     assert [r["name"] for r in budget] == ["q_simple_s0", "q_simple_s1", "q_dynamic_s0", "q_dynamic_s1"]
     assert all(r["config"]["max_episodes"] == 7 and r["config"]["progress"] is False for r in budget)
-    from guidedog.algorithms import get_algorithm
-
     assert budget[0]["config"]["total_frames"] == get_algorithm("q").default_config().total_frames  # 0: its own
     assert budget[3]["config"]["seed"] == 1 and budget[3]["config"]["run_dir"] == str(Path("runs/x/q_dynamic_s1"))
 

@@ -25,22 +25,16 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
+from matplotlib.figure import Figure
 from scipy import stats
 
+from guidedog.analysis.statistics import analyse, episode_samples
 from guidedog.training.plots import smooth, trailing_windows
 
 X_AXES = ("episodes", "frames")
 GRID_POINTS = 300
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 trailing_mean = smooth  # the NaN-aware trailing moving average of the per-run plots, vectorised
@@ -55,17 +49,22 @@ def rolling_median(values: np.ndarray, window: int) -> np.ndarray:
         return np.nanmedian(trailing_windows(values, window), axis=1)
 
 
-def band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over seeds (rows) and its 95% t-interval per column; NaN-aware, no interval below 2 seeds."""
+def band(matrix: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds (rows) and its t-interval per column (``scipy.stats.t.interval``, as
+    :func:`guidedog.analysis.statistics.describe`); NaN-aware, no interval below 2 seeds, zero width where every
+    seed has the same value."""
     matrix = np.atleast_2d(np.asarray(matrix, dtype=float))
-    finite = np.isfinite(matrix)
-    n = finite.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(n > 0, np.nansum(matrix, axis=0) / np.maximum(n, 1), np.nan)
-        dev = np.where(finite, matrix - mean, 0.0)
-        sd = np.sqrt((dev**2).sum(axis=0) / np.maximum(n - 1, 1))
-        half = np.where(n >= 2, stats.t.ppf(0.975, np.maximum(n - 1, 1)) * sd / np.sqrt(np.maximum(n, 1)), np.nan)
-    return mean, mean - half, mean + half
+    n = np.isfinite(matrix).sum(axis=0)
+    with warnings.catch_warnings():  # all-NaN columns and single seeds: NaN mean / SD, handled below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(matrix, axis=0)
+        sem = np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1))
+    low, high = np.full(mean.shape, np.nan), np.full(mean.shape, np.nan)
+    spread = (n >= 2) & (sem > 0)
+    low[spread], high[spread] = stats.t.interval(confidence, n[spread] - 1, loc=mean[spread], scale=sem[spread])
+    flat = (n >= 2) & (sem == 0)
+    low[flat] = high[flat] = mean[flat]
+    return mean, low, high
 
 
 class _Curves:
@@ -125,8 +124,7 @@ class _Curves:
 
 
 def _colors(algorithms: Sequence[str]) -> dict[str, Any]:
-    plt = _plt()
-    cmap = plt.get_cmap("tab10")
+    cmap = matplotlib.colormaps["tab10"]
     return {a: cmap(i % 10) for i, a in enumerate(algorithms)}
 
 
@@ -184,14 +182,13 @@ def _finish(fig, axes, path_stem: Path, formats: Sequence[str]) -> dict[str, str
         path = path_stem.with_suffix(f".{fmt}")
         fig.savefig(path, dpi=110, bbox_inches="tight")
         files[fmt] = str(path)
-    _plt().close(fig)
     return files
 
 
 def _grid(nrows: int, ncols: int, height: float = 3.3):
-    plt = _plt()
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.4 * ncols, height * nrows), squeeze=False)
-    return fig, axes
+    """A figure without pyplot: no global backend switch, no figure manager to close, safe beside a notebook."""
+    fig = Figure(figsize=(5.4 * ncols, height * nrows))
+    return fig, fig.subplots(nrows, ncols, squeeze=False)
 
 
 def _xlabel(x: str) -> str:
@@ -252,8 +249,6 @@ def _time_series(curves, layouts, algorithms, colors, out: Path, formats, figure
 
 
 def _box_figures(analysis, layouts, algorithms, colors, out: Path, formats, figures: list) -> None:
-    from guidedog.analysis.statistics import episode_samples
-
     runs = analysis["_runs"]
     last = analysis.get("last", 0)
     for stem, column, metric, title in (("fig9_reward_box", "return", "return", "Fig. 9: reward per episode"),
@@ -313,8 +308,6 @@ def make_figures(out: str | Path, analysis: Mapping[str, Any] | None = None, win
     """Write every study figure to ``<out>/figures/`` and return ``[{id, title, caption, files: {fmt: path}}]``.
 
     ``analysis`` is :func:`guidedog.analysis.statistics.analyse`'s result (computed here when None)."""
-    from guidedog.analysis.statistics import analyse
-
     out = Path(out)
     if analysis is None:
         analysis = analyse(out)

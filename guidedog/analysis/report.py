@@ -2,8 +2,8 @@
 
 What it holds: how the study was produced (the exact command, the study config, each algorithm's run config),
 which runs finished, the results table (mean ± 95% CI across seeds; the final greedy evaluation), IQMs with
-bootstrap CIs, the tests in plain words, and the figures. The HTML is rendered by a small converter of the
-Markdown this module writes (no dependency) and embeds the PNGs as data URIs, so the one file can be mailed.
+bootstrap CIs, the tests in plain words, and the figures. The HTML is the Markdown rendered by the ``markdown``
+package (tables and fenced code extensions), with the PNGs embedded as data URIs so the one file can be mailed.
 """
 
 from __future__ import annotations
@@ -12,13 +12,18 @@ import base64
 import html
 import json
 import math
-import re
 import time
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from guidedog.analysis.statistics import ALPHA, METRICS
+import markdown
+from markdown.extensions import Extension
+from markdown.treeprocessors import Treeprocessor
+
+from guidedog.analysis.figures import make_figures
+from guidedog.analysis.statistics import ALPHA, METRICS, analyse
 
 NAMES = {"q": "Q-learning", "dqn": "DQN", "ppo": "PPO", "hybrid_q": "hybrid Q-learning"}
 
@@ -181,7 +186,7 @@ def _tables(analysis) -> list[str]:
             lines.append(f"| {layout} | {display(algo)} | {cell['return']['n']} | {fmt(frames)} | {fmt(episodes)}"
                          f" | {mean_ci(cell['success_rate'], True)} | {mean_ci(cell['spl'])} | "
                          f"{mean_ci(cell['steps'])} | {mean_ci(cell['steps_to_goal'])} | "
-                         f"{mean_ci(cell['collisions'])} | {mean_ci(cell['falls'])} | {mean_ci(cell['return'])} |")
+                         f"{mean_ci(cell['collisions'])} | {mean_ci(cell['fell'])} | {mean_ci(cell['return'])} |")
     lines += ["", "### Final greedy evaluation (from the fixed start, summary.json)", "",
               "| layout | algorithm | seeds | episodes / eval | success | SPL | median steps to goal | steps / episode "
               "| collisions / episode | falls / episode | return / episode |",
@@ -196,7 +201,7 @@ def _tables(analysis) -> list[str]:
                          f"{fmt(sum(evals) / max(len(evals), 1))} | {mean_ci(cell['eval_success_rate'], True)} | "
                          f"{mean_ci(cell['eval_spl'])} | {mean_ci(cell['eval_median_steps_to_goal'])} | "
                          f"{mean_ci(cell['eval_steps'])} | {mean_ci(cell['eval_collisions'])} | "
-                         f"{mean_ci(cell['eval_falls'])} | {mean_ci(cell['eval_return'])} |")
+                         f"{mean_ci(cell['eval_fell'])} | {mean_ci(cell['eval_return'])} |")
     lines += ["", "### Interquartile mean across seeds [stratified bootstrap 95% CI]", "",
               f"IQM = mean of the middle 50% of the runs (robust to one lucky or broken seed); percentile bootstrap "
               f"with {analysis['reps']} resamples of the runs (rliable's method).", "",
@@ -226,6 +231,13 @@ def _tables(analysis) -> list[str]:
     return lines
 
 
+def _difference(w: Mapping[str, Any], show) -> str:
+    """The Welch 95% CI of mean(a) - mean(b) (not Holm-adjusted: an interval for this one pair)."""
+    if not math.isfinite(w.get("ci_low", math.nan)):
+        return "CI undefined"
+    return f"95% CI [{show(w['ci_low'])}, {show(w['ci_high'])}]"
+
+
 def _pair_sentence(layout: str, metric: str, pair: Mapping[str, Any], higher_is_better: bool) -> str:
     label = METRICS[metric][0]
     a, b = display(pair["a"]), display(pair["b"])
@@ -240,10 +252,12 @@ def _pair_sentence(layout: str, metric: str, pair: Mapping[str, Any], higher_is_
         higher = pair["diff"] > 0
         better = "better" if higher == higher_is_better else "worse"
         head = (f"On {layout}, {a}'s {label} is {'higher' if higher else 'lower'} ({better}) than {b}'s ({means}; "
-                f"Welch t = {w['t']:.2f}, df = {w['df']:.1f}, {fmt_p(w['p_holm'], 'Holm-adjusted p')}).")
+                f"difference {_difference(w, show)}; Welch t = {w['t']:.2f}, df = {w['df']:.1f}, "
+                f"{fmt_p(w['p_holm'], 'Holm-adjusted p')}).")
     else:
-        head = (f"On {layout}, {a}'s and {b}'s {label} do not differ significantly ({means}; Welch t = "
-                f"{w['t']:.2f}, {fmt_p(w['p_holm'], 'Holm-adjusted p')}).")
+        head = (f"On {layout}, {a}'s and {b}'s {label} do not differ significantly ({means}; difference "
+                f"{_difference(w, show)}; Welch t = {w['t']:.2f}, df = {w['df']:.1f}, "
+                f"{fmt_p(w['p_holm'], 'Holm-adjusted p')}).")
     if w["note"] and math.isfinite(w["p_holm"]):
         head += f" Note: {w['note']}."
     tail = []
@@ -284,7 +298,7 @@ def _tests(analysis) -> list[str]:
                 parts.append(f"Kruskal-Wallis H = {om['kruskal_h']:.2f}, {fmt_p(om['kruskal_p'])}")
             lines.append(f"- **{label}** across {om['k']} algorithms: " + "; ".join(parts) + ".")
             for pair in test["pairs"]:
-                lines.append(f"  - {_pair_sentence(layout, metric, pair, test['higher_is_better'])}")
+                lines.append(f"    - {_pair_sentence(layout, metric, pair, test['higher_is_better'])}")
             lines.append("")
     pooled = analysis.get("pooled") or {}
     if pooled:
@@ -343,9 +357,6 @@ def write_report(out: str | Path, analysis: Mapping[str, Any] | None = None,
                  figures: Sequence[Mapping[str, Any]] | None = None) -> dict[str, str]:
     """Write ``<out>/report.md`` and ``<out>/report.html``; the analysis and figures are built from the folder
     (with study.json's settings) when not given. Returns ``{"md": path, "html": path}``."""
-    from guidedog.analysis.figures import make_figures
-    from guidedog.analysis.statistics import analyse
-
     out = Path(out)
     study = _read_study(out)
     settings = (study or {}).get("config", {})
@@ -376,114 +387,37 @@ th{background:#f3f3f3}pre{background:#f6f6f6;padding:0.7em;overflow-x:auto;font-
 img{max-width:100%}h1,h2,h3{line-height:1.2}"""
 
 
-def _inline(text: str, base: Path | None) -> str:
-    out, pos = [], 0
-    for m in re.finditer(r"`([^`]+)`", text):  # code spans first, their content is not formatted
-        out.append(_format_plain(text[pos:m.start()], base))
-        out.append(f"<code>{html.escape(m.group(1))}</code>")
-        pos = m.end()
-    out.append(_format_plain(text[pos:], base))
-    return "".join(out)
+class _EmbedPNGs(Treeprocessor):
+    """Rewrites ``<img src="figures/x.png">`` to a data URI of the file under ``base`` (a one-file report)."""
+
+    def __init__(self, md, base: Path | None):
+        super().__init__(md)
+        self.base = base
+
+    def run(self, root: ET.Element) -> None:
+        for img in root.iter("img"):
+            src = img.get("src", "")
+            if ":" in src:  # already a URL or a data URI
+                continue
+            path = self.base / src if self.base is not None else Path(src)
+            if path.suffix.lower() == ".png" and path.is_file():
+                img.set("src", "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii"))
 
 
-def _format_plain(text: str, base: Path | None) -> str:
-    text = html.escape(text, quote=False)
-    text = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", text)
-    return re.sub(r"\[([^\]]+)\]\(([^)]+)\)", lambda m: f'<a href="{html.escape(m.group(2))}">{m.group(1)}</a>', text)
+class _EmbedPNGsExtension(Extension):
+    def __init__(self, base: Path | None):
+        super().__init__()
+        self.base = base
 
-
-def _image(alt: str, src: str, base: Path | None) -> str:
-    path = (base / src) if base is not None else Path(src)
-    if path.suffix.lower() == ".png" and path.exists():
-        data = base64.b64encode(path.read_bytes()).decode("ascii")
-        src = f"data:image/png;base64,{data}"
-    return f'<p><img alt="{html.escape(alt)}" src="{html.escape(src)}"></p>'
+    def extendMarkdown(self, md) -> None:  # noqa: N802 - the markdown package's hook name
+        md.treeprocessors.register(_EmbedPNGs(md, self.base), "embed_pngs", 0)  # after inline images exist
 
 
 def markdown_to_html(text: str, base: str | Path | None = None, title: str = "report") -> str:
-    """The Markdown subset this module writes (headings, paragraphs, lists, tables, fenced code, images, code
-    spans, bold, links) as one HTML page; PNGs under ``base`` are embedded as data URIs."""
+    """Markdown (as this module writes it: tables, fenced code, 4-space nested lists) as one HTML page through the
+    ``markdown`` package; PNG images under ``base`` are embedded as data URIs."""
     base = Path(base) if base is not None else None
-    lines = text.splitlines()
-    body: list[str] = []
-    para: list[str] = []
-    list_depth = 0
-
-    def flush_para():
-        if para:
-            body.append(f"<p>{_inline(' '.join(para), base)}</p>")
-            para.clear()
-
-    def close_lists(depth: int = 0):
-        nonlocal list_depth
-        while list_depth > depth:
-            body.append("</li></ul>")
-            list_depth -= 1
-
-    i = 0
-    while i < len(lines):
-        line = lines[i]
-        stripped = line.strip()
-        if stripped.startswith("```"):
-            flush_para()
-            close_lists()
-            j = i + 1
-            while j < len(lines) and not lines[j].strip().startswith("```"):
-                j += 1
-            body.append(f"<pre><code>{html.escape(chr(10).join(lines[i + 1:j]))}</code></pre>")
-            i = j + 1
-            continue
-        if not stripped:
-            flush_para()
-            close_lists()
-            i += 1
-            continue
-        heading = re.match(r"^(#{1,6})\s+(.*)$", line)
-        if heading:
-            flush_para()
-            close_lists()
-            level = len(heading.group(1))
-            body.append(f"<h{level}>{_inline(heading.group(2), base)}</h{level}>")
-            i += 1
-            continue
-        image = re.match(r"^!\[([^\]]*)\]\(([^)]+)\)\s*$", stripped)
-        if image:
-            flush_para()
-            close_lists()
-            body.append(_image(image.group(1), image.group(2), base))
-            i += 1
-            continue
-        if stripped.startswith("|"):
-            flush_para()
-            close_lists()
-            rows = []
-            while i < len(lines) and lines[i].strip().startswith("|"):
-                rows.append([c.strip() for c in lines[i].strip().strip("|").split("|")])
-                i += 1
-            header, rest = rows[0], [r for r in rows[1:] if not all(set(c) <= set("-: ") for c in r)]
-            body.append("<table><thead><tr>" + "".join(f"<th>{_inline(c, base)}</th>" for c in header)
-                        + "</tr></thead><tbody>")
-            for r in rest:
-                body.append("<tr>" + "".join(f"<td>{_inline(c, base)}</td>" for c in r) + "</tr>")
-            body.append("</tbody></table>")
-            continue
-        item = re.match(r"^(\s*)- (.*)$", line)
-        if item:
-            flush_para()
-            depth = len(item.group(1)) // 2 + 1
-            if depth > list_depth:
-                while list_depth < depth:
-                    body.append("<ul><li>")
-                    list_depth += 1
-            else:
-                close_lists(depth)
-                body.append("</li><li>")
-            body.append(_inline(item.group(2), base))
-            i += 1
-            continue
-        para.append(stripped)
-        i += 1
-    flush_para()
-    close_lists()
+    body = markdown.markdown(text, extensions=["tables", "fenced_code", "sane_lists", _EmbedPNGsExtension(base)],
+                             output_format="html")
     return (f"<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
-            f"<style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+            f"<style>{_CSS}</style></head><body>\n{body}\n</body></html>\n")

@@ -12,7 +12,13 @@ the interquartile mean (IQM, ``trim_mean(x, 0.25)``) and the probability of impr
 stratified percentile bootstrap 95% CI (runs resampled within each layout; rliable itself needs ``arch<8``,
 which does not import here). The episode-level tables feed descriptive box plots only.
 
-Everything returns plain dicts and lists (NaN where a number is undefined; :func:`to_jsonable` for JSON).
+Where scipy computes a number, it is scipy's: Welch's t, degrees of freedom and the CI of the difference of means
+come from ``ttest_ind(equal_var=False)`` (its ``.df`` and ``.confidence_interval()``), the CI of a mean from
+``t.interval``. The stratified bootstrap (IQM, probability of improvement) is this module's own, vectorised:
+rliable's definitions, checked against scipy's ``trim_mean`` / ``bootstrap`` / ``mannwhitneyu`` in the tests.
+
+Everything returns plain dicts and lists (NaN where a number is undefined; :func:`guidedog.logging.to_jsonable`
+for JSON).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from guidedog.training.plots import load_records
+from guidedog.logging.records import read_columns
 
 ALPHA = 0.05
 
@@ -40,20 +46,24 @@ METRICS: dict[str, tuple[str, bool]] = {
     "steps_to_goal": ("mean steps to the goal (successful episodes)", False),
     "median_steps_to_goal": ("median steps to the goal (successful episodes)", False),
     "collisions": ("collisions per episode", False),
-    "falls": ("falls per episode", False),
+    "fell": ("falls per episode", False),
+    "timed_out": ("time-outs per episode", False),
     "eval_success_rate": ("greedy success rate", True),
+    "eval_collision_free_success_rate": ("greedy collision-free success rate", True),
     "eval_spl": ("greedy SPL", True),
     "eval_return": ("greedy return per episode", True),
     "eval_steps": ("greedy steps per episode", False),
     "eval_median_steps_to_goal": ("greedy median steps to the goal", False),
     "eval_collisions": ("greedy collisions per episode", False),
-    "eval_falls": ("greedy falls per episode", False),
+    "eval_fell": ("greedy falls per episode", False),
+    "eval_timed_out": ("greedy time-outs per episode", False),
 }
 #: the metrics tested across algorithms (each a Holm family per layout)
 TESTED = ("return", "success_rate", "spl", "steps", "collisions", "eval_success_rate", "eval_return")
-_EVAL_KEYS = {"eval_success_rate": "success_rate", "eval_spl": "spl", "eval_return": "return",
-              "eval_steps": "steps", "eval_median_steps_to_goal": "median_steps_to_goal",
-              "eval_collisions": "collisions", "eval_falls": "falls"}
+#: eval_* metric -> its key in summary.json's "final_greedy_eval" (the per-episode means, named as the records)
+_EVAL_KEYS = {key: key.removeprefix("eval_") for key in METRICS if key.startswith("eval_")}
+#: summary.json's greedy-evaluation keys before they were named like the episode records' columns
+_OLD_EVAL_KEYS = {"fell": "falls", "timed_out": "timeouts"}
 
 
 # ---------------------------------------------------------------------------------------------------- loading
@@ -72,7 +82,7 @@ def load_runs(out: str | Path) -> list[dict[str, Any]]:
             continue
         summary = _read_json(files["summary.json"])
         config = _read_json(files["config.json"]) or {}
-        records = load_records(files["episodes.csv"]) if files["episodes.csv"].exists() else {}
+        records = read_columns(files["episodes.csv"]) if files["episodes.csv"].exists() else {}
         meta = summary or config
         algorithm, layout, seed = meta.get("algorithm"), meta.get("layout"), meta.get("seed")
         if records and len(records.get("episode", [])):
@@ -136,11 +146,12 @@ def run_metrics(run: Mapping[str, Any], last: int = 100) -> dict[str, Any]:
         "return": _mean(col("return")), "success_rate": _mean(success.astype(float)), "spl": _mean(col("spl")),
         "steps": _mean(steps), "steps_to_goal": _mean(goal_steps),
         "median_steps_to_goal": float(np.median(goal_steps)) if len(goal_steps) else math.nan,
-        "collisions": _mean(col("collisions")), "falls": _mean(col("fell")),
+        "collisions": _mean(col("collisions")), "fell": _mean(col("fell")), "timed_out": _mean(col("timed_out")),
     })
     final = ((run.get("summary") or {}).get("final_greedy_eval")) or {}
     for key, name in _EVAL_KEYS.items():
-        row[key] = float(final.get(name, math.nan)) if final.get(name) is not None else math.nan
+        value = final.get(name, final.get(_OLD_EVAL_KEYS.get(name, name)))  # older run folders: "falls", "timeouts"
+        row[key] = float(value) if value is not None else math.nan
     row["eval_episodes"] = int(final.get("episodes", 0) or 0)
     return row
 
@@ -168,8 +179,9 @@ def group(rows: Sequence[Mapping[str, Any]], metric: str) -> dict[str, dict[str,
 
 
 # ---------------------------------------------------------------------------------------------------- estimates
-def describe(x: Sequence[float]) -> dict[str, float]:
-    """n, mean, SD and the t-based 95% CI of the mean across seeds (NaN CI when n < 2)."""
+def describe(x: Sequence[float], confidence: float = 0.95) -> dict[str, float]:
+    """n, mean, SD and the t-based CI of the mean across seeds (``scipy.stats.t.interval``; NaN CI when n < 2, a
+    zero-width CI when every seed has the same value)."""
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
     n = len(x)
@@ -179,8 +191,10 @@ def describe(x: Sequence[float]) -> dict[str, float]:
     if n < 2:
         return {"n": 1, "mean": mean, "sd": math.nan, "ci_low": math.nan, "ci_high": math.nan}
     sd = float(x.std(ddof=1))
-    half = float(stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n))
-    return {"n": n, "mean": mean, "sd": sd, "ci_low": mean - half, "ci_high": mean + half}
+    if sd == 0:  # scipy gives NaN for scale 0; no spread across seeds is a point, not an unknown
+        return {"n": n, "mean": mean, "sd": 0.0, "ci_low": mean, "ci_high": mean}
+    low, high = stats.t.interval(confidence, n - 1, loc=mean, scale=sd / math.sqrt(n))
+    return {"n": n, "mean": mean, "sd": sd, "ci_low": float(low), "ci_high": float(high)}
 
 
 def iqm(x: Sequence[float]) -> float:
@@ -208,7 +222,17 @@ def iqm_ci(strata: Sequence[Sequence[float]] | np.ndarray, reps: int = 2000, see
     """IQM over all runs of all strata (layouts) with a stratified percentile bootstrap CI (rliable's method).
 
     ``strata`` is one array of per-seed values per layout, or a single array (one stratum). The CI is NaN when
-    fewer than 2 runs (nothing to resample)."""
+    fewer than 2 runs (nothing to resample).
+
+    The same maths as rliable (Agarwal et al. 2021; ``rliable.metrics.aggregate_iqm`` with
+    ``rliable.library.get_interval_estimates``): the point estimate is ``scipy.stats.trim_mean(scores, 0.25,
+    axis=None)`` over every run of every stratum (rliable's ``num_runs x num_tasks`` matrix flattened); each
+    bootstrap replicate draws, within each stratum independently, as many runs as it has with replacement
+    (rliable's ``StratifiedBootstrap`` without ``task_bootstrap``) and takes the IQM of all drawn runs; the CI is
+    the ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles of the replicates (rliable's default
+    ``method="percentile"``). Unlike rliable's matrix, strata may hold different numbers of runs (a failed
+    seed). Kept here because rliable needs ``arch<8``, which does not import beside pandas 3; the tests check it
+    against ``scipy.stats.bootstrap(method="percentile")`` and a plain loop of rliable's definition."""
     strata = _as_strata(strata)
     pooled = np.concatenate(strata) if strata else np.array([])
     point = iqm(pooled)
@@ -229,8 +253,9 @@ def _as_strata(strata) -> list[np.ndarray]:
 
 
 def probability_of_improvement(x: Sequence[float], y: Sequence[float], higher_is_better: bool = True) -> float:
-    """P(X > Y) for a random run of X and one of Y (ties count half): the Mann-Whitney U statistic / (n m).
-    With ``higher_is_better=False``, P(X < Y)."""
+    """P(X > Y) for a random run of X and one of Y (ties count half): the Mann-Whitney U statistic / (n m), as
+    rliable's ``probability_of_improvement`` computes it per task (``scipy.stats.mannwhitneyu(x, y).statistic /
+    (n m)``, 0.5 for identical samples). With ``higher_is_better=False``, P(X < Y)."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     if not len(x) or not len(y):
         return math.nan
@@ -250,9 +275,10 @@ def _poi_rows(xb: np.ndarray, yb: np.ndarray, higher_is_better: bool) -> np.ndar
 def poi_ci(xs: Sequence[Sequence[float]] | np.ndarray, ys: Sequence[Sequence[float]] | np.ndarray,
            higher_is_better: bool = True, reps: int = 2000, seed: int = 0,
            confidence: float = 0.95) -> dict[str, float]:
-    """Probability of improvement of X over Y averaged over strata (layouts), with a stratified bootstrap CI
-    (rliable: runs of X and of Y resampled independently within each stratum). ``xs`` and ``ys`` are aligned
-    lists of per-layout arrays, or single arrays."""
+    """Probability of improvement of X over Y averaged over strata (layouts), with a stratified percentile
+    bootstrap CI (rliable's ``StratifiedIndependentBootstrap``: runs of X and of Y resampled independently within
+    each stratum, the replicate's P averaged over strata). ``xs`` and ``ys`` are aligned lists of per-layout
+    arrays, or single arrays."""
     xs, ys = _as_strata_pairs(xs, ys)
     if not xs:
         return {"p": math.nan, "ci_low": math.nan, "ci_high": math.nan}
@@ -295,10 +321,12 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return out.tolist()
 
 
-def welch(x: Sequence[float], y: Sequence[float]) -> dict[str, Any]:
-    """Welch's unequal-variance t-test of mean(x) vs mean(y); ``note`` says why a result is NaN."""
+def welch(x: Sequence[float], y: Sequence[float], confidence: float = 0.95) -> dict[str, Any]:
+    """Welch's unequal-variance t-test of mean(x) vs mean(y), all from ``scipy.stats.ttest_ind(equal_var=False)``:
+    ``t``, ``df`` (Welch-Satterthwaite), two-sided ``p`` and ``ci_low`` / ``ci_high``, the CI of
+    mean(x) - mean(y). ``note`` says why a result is NaN."""
     x, y = np.asarray(x, float), np.asarray(y, float)
-    res = {"t": math.nan, "df": math.nan, "p": math.nan, "note": ""}
+    res = {"t": math.nan, "df": math.nan, "p": math.nan, "ci_low": math.nan, "ci_high": math.nan, "note": ""}
     if len(x) < 2 or len(y) < 2:
         res["note"] = f"n too small for a t-test (n = {len(x)} and {len(y)}; needs at least 2 seeds each)"
         return res
@@ -309,9 +337,9 @@ def welch(x: Sequence[float], y: Sequence[float]) -> dict[str, Any]:
     with warnings.catch_warnings():  # scipy warns of "precision loss" when one group is constant: Welch is fine
         warnings.simplefilter("ignore", RuntimeWarning)
         r = stats.ttest_ind(x, y, equal_var=False)
-    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
-    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
-    res.update(t=float(r.statistic), df=float(df), p=float(r.pvalue))
+        ci = r.confidence_interval(confidence)
+    res.update(t=float(r.statistic), df=float(r.df), p=float(r.pvalue), ci_low=float(ci.low),
+               ci_high=float(ci.high))
     return res
 
 
@@ -467,18 +495,3 @@ def analyse(out: str | Path, last: int = 100, reps: int = 2000, seed: int = 0,
         "seed_rows": rows, "summary": summary, "tests": tests, "pooled": pooled,
         "episodes": episode_table(runs, last, order), "_runs": runs,
     }
-
-
-def to_jsonable(obj: Any) -> Any:
-    """The analysis as strict JSON: without the raw records (``_runs``), numpy types converted, NaN -> None."""
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items() if not str(k).startswith("_")}
-    if isinstance(obj, list | tuple):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj

@@ -14,6 +14,7 @@ figures (figures/) and the report (report.md, report.html) are built from whatev
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import os
@@ -28,7 +29,15 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
+from guidedog.algorithms import available, get_algorithm
+from guidedog.analysis.figures import make_figures
+from guidedog.analysis.report import write_report
+from guidedog.analysis.statistics import analyse
 from guidedog.config import ConfigError, apply_overrides, option, to_dict
+from guidedog.logging import to_jsonable
+from guidedog.training import train
 
 IGNORED_KEYS = ("run_dir", "progress", "resume")  # config keys that do not change what a run computes
 
@@ -98,8 +107,6 @@ def overrides_for(cfg: StudyConfig, algorithm: str, layout: str, seed: int) -> l
 
 def plan(cfg: StudyConfig) -> list[dict]:
     """Every run of the grid with its resolved config, validated before anything is launched."""
-    from guidedog.algorithms import available, get_algorithm
-
     known = available()
     unknown = [a for a in cfg.algorithms if a not in known]
     if unknown:
@@ -155,12 +162,7 @@ def _child(algorithm: str, args: list[str], run_dir: str) -> None:
     folder = Path(run_dir)
     _die_with_parent()
     try:
-        import torch
-
         torch.set_num_threads(1)
-        from guidedog.algorithms import get_algorithm
-        from guidedog.training import train
-
         cfg = apply_overrides(get_algorithm(algorithm).default_config(), args)
         train(algorithm, cfg)
     except BaseException:
@@ -192,8 +194,6 @@ def _die_with_parent() -> None:
     if not sys.platform.startswith("linux") or not parent:
         return
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         return
@@ -317,13 +317,10 @@ def load_study(out: str | Path) -> dict | None:
 
 def build_outputs(cfg: StudyConfig, log=print) -> dict:
     """statistics.json, figures/ and report.md / report.html from the runs in ``cfg.out``."""
-    from guidedog.analysis.figures import make_figures
-    from guidedog.analysis.report import write_report
-    from guidedog.analysis.statistics import analyse, to_jsonable
-
     out = Path(cfg.out)
     analysis = analyse(out, last=cfg.last_episodes, reps=cfg.bootstrap, algorithms=cfg.algorithms)
-    (out / "statistics.json").write_text(json.dumps(to_jsonable(analysis), indent=2) + "\n")
+    public = {k: v for k, v in analysis.items() if not k.startswith("_")}  # "_runs": the raw records, not JSON
+    (out / "statistics.json").write_text(json.dumps(to_jsonable(public), indent=2, allow_nan=False) + "\n")
     figures = make_figures(out, analysis, window=cfg.window, formats=cfg.formats)
     paths = write_report(out, analysis=analysis, figures=figures)
     log(f"report: {paths['md']} and {paths['html']} ({len(figures)} figures in {out / 'figures'})")
