@@ -9,8 +9,9 @@ seed-level statistics and a report (report.md / report.html in the study folder)
 
 import sys
 
-from guidedog.analysis.study import StudyConfig, StudyError, run_study
+from guidedog.analysis.study import StudyConfig, run_study
 from guidedog.config import parse_cli
+from guidedog.errors import one_line_errors
 
 defaults = StudyConfig(
     algorithms=["q", "dqn", "ppo"],
@@ -22,7 +23,5 @@ defaults = StudyConfig(
 )
 
 if __name__ == "__main__":
-    try:
+    with one_line_errors():  # a bad grid, key or value (StudyError, ConfigError: ValueErrors) is one line, no traceback
         run_study(parse_cli(defaults, sys.argv[1:]), argv=sys.argv[1:])
-    except StudyError as e:
-        raise SystemExit(f"error: {e}") from None
