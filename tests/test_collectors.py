@@ -21,7 +21,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
 
 from guidedog.collectors import make_collector, make_replay_buffer
-from guidedog.envs.simulator import EVENT_KEYS
+from guidedog.envs.events import EVENT_KEYS
 from guidedog.envs.transforms import EpisodeStatistics
 from guidedog.logging import (
     COLUMN_TYPES,
@@ -37,10 +37,7 @@ from guidedog.logging import (
     to_jsonable,
 )
 
-# the world's own event keys, so the mock stays in step with EpisodeStatistics' defaults (the time-out event is
-# being renamed from "timeout" to "timed_out", the records' column name)
-TIMED_OUT = "timed_out" if "timed_out" in EVENT_KEYS else "timeout"
-EVENTS = ("collision", "fell", "reached_goal", TIMED_OUT)
+EVENTS = ("collision", "fell", "reached_goal", "timed_out")  # the world's event keys: see the first test
 STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance")
 
 
@@ -92,7 +89,7 @@ class MockEnv(EnvBase):
         self.t = self.t + 1
         done = self.t >= self.length
         goal = done & (torch.arange(len(done)) == 0)
-        out = self._observe(collision=action == 1, reached_goal=goal, **{TIMED_OUT: done & ~goal})
+        out = self._observe(collision=action == 1, reached_goal=goal, timed_out=done & ~goal)
         out["reward"] = torch.where(goal, 10.0, -1.0)[..., None]
         out["done"] = done[..., None]
         out["terminated"] = done[..., None]
@@ -107,6 +104,10 @@ def random_policy(env: EnvBase) -> RandomPolicy:
 
 
 # ---------------------------------------------------------------------------------------------------- collectors
+def test_mock_env_emits_the_worlds_event_keys():
+    assert EVENTS == EVENT_KEYS  # what EpisodeStatistics reads by default, so the end-to-end test below is real
+
+
 def test_single_collector_frames_per_batch_and_total():
     env = MockEnv()
     collector = make_collector(MockEnv, random_policy(env), frames_per_batch=8, total_frames=24)
