@@ -11,9 +11,29 @@ from torchrl.objectives import LossModule
 
 from guidedog.modules.qtable import QTable
 
-__all__ = ["TabularQLoss"]
+__all__ = ["DUPLICATES", "TabularQLoss", "table_step"]
 
-_DUPLICATES = ("sequential", "mean", "sum")
+DUPLICATES = ("sequential", "mean", "sum")  # how a pair seen k times in one batch moves (TabularQLoss docstring)
+
+
+@torch.no_grad()
+def table_step(table: torch.Tensor, state: torch.Tensor, action: torch.Tensor, delta: torch.Tensor, alpha: float,
+               duplicates: str = "sequential") -> None:
+    """``table[state, action] += alpha * delta`` in place, a pair seen ``k`` times in the batch moving by
+    ``(1 - (1 - alpha)^k) * mean(delta)`` (``"sequential"``), ``alpha * mean(delta)`` (``"mean"``) or
+    ``alpha * sum(delta)`` (``"sum"``): the semantics of :class:`TabularQLoss`, which calls it."""
+    index = (state, action)
+    if duplicates == "sum":
+        table.index_put_(index, alpha * delta, accumulate=True)
+        return
+    total = torch.zeros_like(table).index_put_(index, delta, accumulate=True)
+    count = torch.zeros_like(table).index_put_(index, torch.ones_like(delta), accumulate=True)
+    seen = count > 0
+    mean_delta = total[seen] / count[seen]
+    if duplicates == "mean":
+        table[seen] += alpha * mean_delta
+    else:
+        table[seen] += (1.0 - (1.0 - alpha) ** count[seen]) * mean_delta
 
 
 class TabularQLoss(LossModule):
@@ -55,8 +75,8 @@ class TabularQLoss(LossModule):
 
     def __init__(self, qtable: QTable, gamma: float = 0.99, alpha: float = 0.1, duplicates: str = "sequential"):
         super().__init__()
-        if duplicates not in _DUPLICATES:
-            raise ValueError(f"duplicates must be one of {_DUPLICATES}, got {duplicates!r}")
+        if duplicates not in DUPLICATES:
+            raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
         self.qtable = qtable
         self.gamma = gamma
         self.alpha = alpha
@@ -105,19 +125,7 @@ class TabularQLoss(LossModule):
         target = reward + self.gamma * (1.0 - terminated) * bootstrap
         delta = target - table[state, action]
 
-        index = (state, action)
-        if self.duplicates == "sum":
-            table.index_put_(index, self.alpha * delta, accumulate=True)
-        else:
-            total = torch.zeros_like(table).index_put_(index, delta, accumulate=True)
-            count = torch.zeros_like(table).index_put_(index, torch.ones_like(delta), accumulate=True)
-            seen = count > 0
-            mean_delta = total[seen] / count[seen]
-            if self.duplicates == "mean":
-                step = self.alpha * mean_delta
-            else:
-                step = (1.0 - (1.0 - self.alpha) ** count[seen]) * mean_delta
-            table[seen] += step
+        table_step(table, state, action, delta, self.alpha, self.duplicates)
 
         return TensorDict(
             {"loss_td": delta.pow(2).mean(), "td_error_abs_mean": delta.abs().mean()},
