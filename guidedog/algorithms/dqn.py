@@ -4,10 +4,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.modules import EGreedyModule, QValueModule
+from torchrl.objectives import DQNLoss, HardUpdate
+
 from guidedog.algorithms.common import NavigationConfig, env_transforms
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
+from guidedog.modules import make_q_network
 
 
 @dataclass
@@ -15,13 +21,15 @@ class DQNConfig(NavigationConfig):
     """Reward and curriculum as tabular ``q``'s tuned defaults: a greedy argmax policy stalls on WAIT unless
     waiting forever costs far more than a collision (docs/results.md)."""
 
-    total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)")
+    total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)",
+                               minimum=1)
     step_cost: float = option(0.1, "progress scheme: cost per macro-step")
     progress_scale: float = option(2.0, "progress reward per metre of geodesic distance gained")
     curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
     curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
     curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")
-    eval_every: int = option(25_000, "frames between greedy evaluations (the best one is kept in best.pt)")
+    eval_every: int = option(25_000, "frames between greedy evaluations (the best one is kept in best.pt)",
+                             minimum=0)
     gamma: float = option(0.99, "discount")
     lr: float = option(5e-4, "Adam learning rate")
     hidden: tuple[int, ...] = option((256, 256), "Q-network hidden sizes; the thesis-sized net is (256, 512, 256)")
@@ -43,13 +51,6 @@ def transforms(cfg: DQNConfig, layout) -> list:
 
 
 def build(cfg: DQNConfig, env) -> OffPolicyParts:
-    import torch
-    from tensordict.nn import TensorDictSequential
-    from torchrl.modules import EGreedyModule, QValueModule
-    from torchrl.objectives import DQNLoss, HardUpdate
-
-    from guidedog.modules import make_q_network
-
     if cfg.loss not in ("huber", "mse"):
         raise ValueError(f"loss must be 'huber' or 'mse', got {cfg.loss!r}")
     qnet = make_q_network(env, hidden=tuple(cfg.hidden))

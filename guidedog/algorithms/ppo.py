@@ -4,10 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
 from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
+from guidedog.modules import make_actor_critic
 
 
 @dataclass
@@ -16,7 +21,8 @@ class PPOConfig(NavigationConfig):
     A* route: a policy that also reads the goal vector learns "head for the goal" and, started only on the route,
     never learns the side regions of `simple` that lie towards the goal through a wall (seed 1 looped there)."""
 
-    total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)")
+    total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)",
+                               minimum=1)
     curriculum_start: float = option(0.8, "probability of a curriculum start (a random free cell) at frame 0")
     curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
     curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")
@@ -44,12 +50,6 @@ def transforms(cfg: PPOConfig, layout) -> list:
 
 
 def build(cfg: PPOConfig, env) -> OnPolicyParts:
-    import torch
-    from torchrl.objectives import ClipPPOLoss
-    from torchrl.objectives.value import GAE
-
-    from guidedog.modules import make_actor_critic
-
     model = make_actor_critic(env, shared=tuple(cfg.shared), actor_hidden=tuple(cfg.actor_hidden),
                               critic_hidden=tuple(cfg.critic_hidden))
     actor, critic = model.get_policy_operator(), model.get_value_operator()

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from tensordict.nn import TensorDictSequential
+from torchrl.modules import EGreedyModule, QValueModule
+
 from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
+from guidedog.modules import QTable
+from guidedog.objectives import TabularQLoss
 
 
 @dataclass
@@ -16,14 +21,16 @@ class QConfig(NavigationConfig):
     policy stalls on WAIT wherever one noisy update pushed the better action below it), a step cost large next
     to the collision penalty, finer heading bins than one turn macro, the start curriculum and replay."""
 
-    total_frames: int = option(150_000, "macro-steps to train for (about 5 minutes on 2 cores)")
+    total_frames: int = option(150_000, "macro-steps to train for (about 5 minutes on 2 cores)",
+                               minimum=1)
     step_cost: float = option(0.1, "progress scheme: cost per macro-step (waiting forever must cost more than a "
                                    "collision)")
     progress_scale: float = option(2.0, "progress reward per metre of geodesic distance gained")
     curriculum_start: float = option(0.8, "probability of starting on a random route cell at frame 0")
     curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
     curriculum_frames: int = option(120_000, "frames over which the start curriculum anneals")
-    eval_every: int = option(10_000, "frames between greedy evaluations (the best one is kept in best.pt)")
+    eval_every: int = option(10_000, "frames between greedy evaluations (the best one is kept in best.pt)",
+                             minimum=0)
     gamma: float = option(0.99, "discount")
     alpha: float = option(0.2, "Q-table step size at frame 0")
     alpha_end: float = option(0.02, "step size after alpha_frames")
@@ -46,14 +53,8 @@ def transforms(cfg: QConfig, layout) -> list:
 
 
 def build(cfg: QConfig, env) -> OffPolicyParts:
-    from tensordict.nn import TensorDictSequential
-    from torchrl.modules import EGreedyModule, QValueModule
-
-    from guidedog.modules import QTable
-    from guidedog.objectives import TabularQLoss
-
     num_states = int(env.observation_spec["state"].space.n)
-    table = QTable(num_states, 4, init=cfg.init)
+    table = QTable(num_states, int(env.action_spec.n), init=cfg.init)
     greedy = TensorDictSequential(table, QValueModule(spec=env.action_spec_unbatched))
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
