@@ -9,15 +9,16 @@ from chain_mdp import GOAL, OBS, ChainEnv, chain_observation, q_star  # the shar
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Categorical
+from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueModule
+from torchrl.objectives import SoftUpdate
 
-from guidedog.algorithms import available
-from guidedog.envs import resolve_layout
+from guidedog.algorithms import available, get_algorithm
+from guidedog.algorithms.hybrid_q import LOCAL_OBSERVATION, HybridQConfig, local_keys
+from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import GridDiscretisation
-from guidedog.modules import QTable
-from guidedog.modules.hybrid_q import BoundedResidual, HybridQ, SelectFeatures, distance_prior, make_residual
-from guidedog.objectives import TabularQLoss
-from guidedog.objectives.hybrid_q import HybridQLoss, TargetUpdater
+from guidedog.modules import BoundedResidual, HybridQ, QTable, SelectFeatures, distance_prior, make_residual
+from guidedog.objectives import HybridQLoss, TabularQLoss
 from guidedog.training import train_from_cli
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -56,12 +57,14 @@ def test_one_call_moves_the_table_by_alpha_delta_and_grads_only_the_residual():
     with torch.no_grad():  # a non-zero residual, so the combined Q is really used
         for p in q.residual.parameters():
             p.normal_(0.0, 0.3)
-    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=0.1)
+    loss = HybridQLoss(q, gamma=0.9, alpha=0.5)
+    updater = SoftUpdate(loss, tau=0.1)  # TorchRL's Polyak updater moves the loss's target parameters
     td = batch(states=[0, 1], actions=[1, 0], rewards=[1.0, -0.5], next_states=[2, 3], terminated=[False, True])
     before = q.table.clone()
     with torch.no_grad():
         f = q.residual(td["observation"])
-        f_next = loss.target_residual(td["next", "observation"])
+        with loss.target_residual_params.to_module(q.residual):
+            f_next = q.residual(td["next", "observation"])
         q_sa = before[[0, 1], [1, 0]] + f[[0, 1], [1, 0]]
         bootstrap = (before[[2, 3]] + f_next).max(-1).values
         y = torch.tensor([1.0, -0.5]) + 0.9 * torch.tensor([1.0, 0.0]) * bootstrap
@@ -77,16 +80,17 @@ def test_one_call_moves_the_table_by_alpha_delta_and_grads_only_the_residual():
     grads = [p.grad for p in q.residual.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads) and any(g.abs().sum() > 0 for g in grads)
     assert not q.table.requires_grad and q.table.grad is None
-    assert all(p.grad is None for p in loss.target_residual.parameters())
+    target = loss.target_residual_params
+    assert all(not t.requires_grad and t.grad is None for t in target.values(True, True))
     # the target copy moves by tau towards the online residual
-    online = [p.detach().clone() for p in q.residual.parameters()]
-    old = [p.detach().clone() for p in loss.target_residual.parameters()]
+    old = target.clone()
     with torch.no_grad():
         next(iter(q.residual.parameters())).add_(1.0)
-        online[0] += 1.0
-    TargetUpdater(loss).step()
-    for t, o, w in zip(loss.target_residual.parameters(), old, online):
-        assert torch.allclose(t, o + 0.1 * (w - o), atol=1e-6)
+    online = TensorDict.from_module(q.residual).detach().clone()
+    updater.step()
+    for key, t in target.items(True, True):
+        assert torch.allclose(t, old[key] + 0.1 * (online[key] - old[key]), atol=1e-6), key
+    assert any(not torch.equal(t, old[key]) for key, t in target.items(True, True))  # it moved
     # residual_weight 0 (before residual_starts): the table still learns, the network gets no gradient
     q.residual.zero_grad()
     loss.residual_weight = 0.0
@@ -111,9 +115,11 @@ def test_bounded_residual_starts_at_zero_and_never_exceeds_its_bound():
         BoundedResidual(torch.nn.Identity(), 0.0)
 
 
-def train_on_chain(env, q, loss, steps=400):
-    """``steps`` random-action batches of the chain, each one loss call and one Adam step; the last loss output."""
+def train_on_chain(env, q, loss, steps=400, tau=0.05):
+    """``steps`` random-action batches of the chain, each one loss call, one Adam step and (with a target copy)
+    one ``SoftUpdate(tau)`` step; the last loss output."""
     optimizer = torch.optim.Adam(q.residual.parameters(), lr=1e-3)
+    updater = SoftUpdate(loss, tau=tau) if loss.delay_residual else None
     td = env.reset()
     for _ in range(steps):
         td = env.rand_action(td)
@@ -122,7 +128,8 @@ def train_on_chain(env, q, loss, steps=400):
         optimizer.zero_grad()
         out["loss_residual"].backward()
         optimizer.step()
-        loss.update_target()  # a no-op without a target copy
+        if updater is not None:
+            updater.step()
     return out
 
 
@@ -132,8 +139,8 @@ def test_converges_to_q_star_on_a_chain(target_tau, bound):
     gamma = 0.9
     env = ChainEnv(num_envs=16)
     q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=bound)
-    loss = HybridQLoss(q, gamma=gamma, alpha=0.5, target_tau=target_tau)
-    out = train_on_chain(env, q, loss)
+    loss = HybridQLoss(q, gamma=gamma, alpha=0.5, delay_residual=target_tau is not None)
+    out = train_on_chain(env, q, loss, tau=target_tau)
     states = torch.arange(GOAL)
     values = q(TensorDict(state=states, observation=chain_observation(states), batch_size=[GOAL]))["action_value"]
     assert torch.allclose(values.detach(), q_star(gamma)[:GOAL], atol=1e-3), values
@@ -152,7 +159,7 @@ def test_decoupled_table_is_tabular_q_and_the_residual_fits_what_it_leaves():
     reference.init_from(init)
     td = batch(states=[0, 1, 0], actions=[1, 0, 1], rewards=[1.0, -0.5, 0.2], next_states=[2, 3, 1],
                terminated=[False, True, False])
-    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=None, coupling="decoupled")
+    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, delay_residual=False, coupling="decoupled")
     with torch.no_grad():
         y = torch.tensor([1.0, -0.5, 0.2]) + 0.9 * torch.tensor([1.0, 0.0, 1.0]) * init[[2, 3, 1]].max(-1).values
         wanted = y - init[[0, 1, 0], [1, 0, 1]]  # what the table leaves over
@@ -161,7 +168,10 @@ def test_decoupled_table_is_tabular_q_and_the_residual_fits_what_it_leaves():
     TabularQLoss(reference, gamma=0.9, alpha=0.5)(td)
     assert torch.allclose(q.table, reference.table, atol=1e-6)  # the residual does not touch the table's update
     assert out["loss_residual"].item() == pytest.approx(torch.nn.functional.smooth_l1_loss(f, wanted).item(), abs=1e-6)
-    assert HybridQLoss(q, target_tau=0.05, coupling="decoupled").target_residual is None  # nothing reads one
+    decoupled = HybridQLoss(q, coupling="decoupled")  # nothing reads a target copy: the loss makes none
+    assert not decoupled.delay_residual and "target_residual_params" not in dict(decoupled.named_children())
+    with pytest.raises(RuntimeError, match="target parameters"):
+        SoftUpdate(decoupled, tau=0.05)
     with pytest.raises(ValueError, match="coupling"):
         HybridQLoss(q, coupling="both")
 
@@ -170,7 +180,8 @@ def table_and_residual_after_chain(coupling, bound):
     """Train a hybrid with ``coupling`` on the chain (gamma 0.9); its table, its residual per state, and Q*."""
     torch.manual_seed(0)
     q = HybridQ(num_states=GOAL + 1, observation_size=OBS, num_actions=2, hidden=(16,), residual_bound=bound)
-    train_on_chain(ChainEnv(num_envs=16), q, HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=None, coupling=coupling))
+    train_on_chain(ChainEnv(num_envs=16), q, HybridQLoss(q, gamma=0.9, alpha=0.5, delay_residual=False,
+                                                         coupling=coupling))
     return q.table[:GOAL], q.residual(chain_observation(torch.arange(GOAL))), q_star(0.9)[:GOAL]
 
 
@@ -189,8 +200,8 @@ def test_advantage_table_is_tabular_q_and_the_residual_fits_the_sampled_advantag
     reference.init_from(init)
     td = batch(states=[0, 1, 0], actions=[1, 0, 1], rewards=[1.0, -0.5, 0.2], next_states=[2, 3, 1],
                terminated=[False, True, False])
-    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, target_tau=0.05, coupling="advantage")
-    assert loss.target_residual is None
+    loss = HybridQLoss(q, gamma=0.9, alpha=0.5, coupling="advantage")
+    assert not loss.delay_residual
     with torch.no_grad():
         y = torch.tensor([1.0, -0.5, 0.2]) + 0.9 * torch.tensor([1.0, 0.0, 1.0]) * init[[2, 3, 1]].max(-1).values
         wanted = y - init[[0, 1, 0]].max(-1).values  # y - V_T(s), not y - T[s, a]
@@ -278,33 +289,53 @@ def load_recipe(name):
     return module
 
 
-@pytest.mark.parametrize("name", ["hybrid_q_simple", "hybrid_q_dynamic"])
-def test_recipe_runs_end_to_end(name, tmp_path):
-    recipe = load_recipe(name)
+@pytest.mark.parametrize("overrides", [[], ["layout=simple"]])
+def test_recipe_runs_end_to_end(overrides, tmp_path):
+    recipe = load_recipe("hybrid_q_dynamic")
     assert recipe.defaults.algorithm == "hybrid_q"
     summary = train_from_cli(recipe.defaults, ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false",
-                                               "media=false", "total_frames=200", f"run_dir={tmp_path}"])
-    assert summary["frames"] >= 200 and summary["layout"] == recipe.defaults.layout
+                                               "media=false", "total_frames=200", "residual_starts=0",
+                                               f"run_dir={tmp_path}", *overrides])
+    assert summary["frames"] >= 200
+    assert summary["layout"] == (overrides[0].split("=")[1] if overrides else recipe.defaults.layout)
     for item in ("config.json", "episodes.csv", "evaluations.csv", "summary.json", "checkpoints/last.pt"):
         assert (tmp_path / item).exists(), item
     state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
-    assert {"qtable", "residual", "explore"} <= set(state["modules"])
+    assert {"qtable", "residual", "residual_target", "explore"} <= set(state["modules"])
     assert state["modules"]["qtable"]["table"].abs().sum() > 0  # the table learnt
-    assert 0.0 <= summary["final_greedy_eval"]["success_rate"] <= 1.0
+    assert summary["final_greedy_eval"]["episodes"] == 2
 
 
 def test_registered():
     assert "hybrid_q" in available()
 
 
-def test_local_features_are_the_flat_observation_less_gps_heading_and_goal_vector():
-    from guidedog.algorithms import get_algorithm
-    from guidedog.algorithms.hybrid_q import HybridQConfig, local_features
-    from guidedog.training.run import build_env
+def _hybrid_env(cfg):
+    layout = resolve_layout(cfg.layout)
+    return TransformedEnv(make_env(layout, num_envs=2, seed=0), Compose(*get_algorithm("hybrid_q").transforms(cfg,
+                                                                                                              layout)))
 
-    cfg = HybridQConfig(layout="simple", num_envs=1)
-    env = build_env(cfg, get_algorithm("hybrid_q"), resolve_layout("simple"), 1, 0, curriculum=False)
-    spec = env.observation_spec
-    place = sum(spec[k].shape[-1] for k in ("gps", "heading", "goal_vector"))
-    assert local_features(env) == list(range(place, spec["observation"].shape[-1]))
-    env.close()
+
+def test_residual_reads_the_local_keys_the_flat_observation_scaled():
+    cfg = HybridQConfig(layout="simple", num_envs=2)
+    env = _hybrid_env(cfg)
+    assert local_keys(cfg) == ("lidar", "velocity", "gyro", "upright", "collision")
+    td = env.rand_step(env.reset())
+    place = sum(td[k].shape[-1] for k in ("gps", "heading", "goal_vector"))
+    for root in (td, td["next"]):  # the same float32 numbers as the old slice of the flat vector
+        assert torch.equal(root[LOCAL_OBSERVATION], root["observation"][..., place:])
+    parts = get_algorithm("hybrid_q").build(cfg, env)
+    qnet = parts.greedy[0]
+    assert qnet.in_keys == ["state", LOCAL_OBSERVATION] and LOCAL_OBSERVATION in parts.loss.in_keys
+    assert isinstance(parts.target_updater, SoftUpdate) and parts.target_updater.eps == pytest.approx(1 - 0.005)
+    assert "residual_target" in parts.modules
+    everything = get_algorithm("hybrid_q").build(HybridQConfig(layout="simple", residual_inputs="all",
+                                                               target_tau=0.0), env)
+    assert everything.greedy[0].in_keys == ["state", "observation"] and everything.target_updater is None
+    # a config without GPS: the flat observation and the networks follow the keys
+    no_gps = HybridQConfig(layout="simple", observation_keys=("heading", "goal_vector", "lidar", "collision"))
+    env = _hybrid_env(no_gps)
+    assert env.observation_spec["observation"].shape[-1] == 2 + 2 + 36 + 1
+    assert env.observation_spec[LOCAL_OBSERVATION].shape[-1] == 36 + 1
+    with pytest.raises(ValueError, match="local"):
+        local_keys(HybridQConfig(observation_keys=("gps", "heading")))

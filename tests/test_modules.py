@@ -5,19 +5,22 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import ClipPPOLoss, DQNLoss, HardUpdate
 from torchrl.objectives.value import GAE
 
+from guidedog.algorithms import get_algorithm
+from guidedog.envs import Macro, make_env, resolve_layout
 from guidedog.modules import QTable, count_parameters, make_actor_critic, make_q_network
 
 OBS = 50
 
 
 class FakeEnv(EnvBase):
-    """Specs shaped like the guide-dog env (flat 50-dim observation, ``Categorical(4)`` action) with random dynamics."""
+    """Specs shaped like the guide-dog env with its transforms (flat 50-dim observation, ``Categorical(len(Macro))``
+    action) with random dynamics."""
 
     def __init__(self, num_envs: int = 3, obs_size: int = OBS, num_states: int = 7):
         super().__init__(batch_size=torch.Size([num_envs]))
@@ -28,7 +31,7 @@ class FakeEnv(EnvBase):
             state=Categorical(num_states, shape=(n,), dtype=torch.int64),
             shape=(n,),
         )
-        self.action_spec = Categorical(4, shape=(n,), dtype=torch.int64)
+        self.action_spec = Categorical(len(Macro), shape=(n,), dtype=torch.int64)
         self.reward_spec = Unbounded(shape=(n, 1))
         self.done_spec = Composite(
             {k: Categorical(2, shape=(n, 1), dtype=torch.bool) for k in ("done", "terminated", "truncated")},
@@ -124,9 +127,8 @@ def test_qtable_with_qvalue_and_egreedy(env, spec_of):
 def test_q_network_from_env(env):
     qnet = make_q_network(env)
     td = qnet(env.reset())
-    assert td["action_value"].shape == (*env.batch_size, 4)
-    n = count_parameters(qnet)
-    assert n == 276_996 and abs(n - 272_644) / 272_644 < 0.1
+    assert td["action_value"].shape == (*env.batch_size, len(Macro))
+    assert count_parameters(qnet) == 276_996  # the thesis's layer sizes on the default 50-dim observation
     assert count_parameters(make_q_network(33)) == 272_644  # the thesis's exact count at 33 inputs
     small = make_q_network(OBS, num_actions=3, hidden=(16,))
     assert count_parameters(small) == OBS * 16 + 16 + 16 * 3 + 3
@@ -192,3 +194,20 @@ def test_dqn_loss_backward(env):
     assert torch.isfinite(out["loss"])
     out["loss"].backward()
     assert all(p.grad is not None for p in qvalue.parameters())
+
+
+@pytest.mark.parametrize("name", ["dqn", "ppo"])
+def test_networks_follow_the_configs_observation_keys(name):
+    """A config that drops GPS: the flat observation shrinks and the networks built from the env's specs follow."""
+    algorithm = get_algorithm(name)
+    sizes = {}
+    for keys in (algorithm.config_cls().observation_keys, ("heading", "goal_vector", "lidar", "collision")):
+        cfg = algorithm.config_cls(layout="simple", num_envs=2, observation_keys=keys)
+        layout = resolve_layout(cfg.layout)
+        env = TransformedEnv(make_env(layout, num_envs=2, seed=0), Compose(*algorithm.transforms(cfg, layout)))
+        parts = algorithm.build(cfg, env)
+        td = parts.greedy(env.reset())
+        assert td["action"].shape == (2,)
+        first = next(m for m in parts.greedy.modules() if isinstance(m, torch.nn.Linear))
+        sizes[keys] = first.in_features
+    assert list(sizes.values()) == [50, 2 + 2 + 36 + 1]

@@ -9,15 +9,23 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from guidedog.envs.events import ThesisReward
+from guidedog.envs.events import EVENT_KEYS, ThesisReward
+from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, observation_scales, pack_observation
 from guidedog.envs.layout import Layout
-from guidedog.envs.transforms import EpisodeStatistics, GridDiscretisation, GuideDogReward, ProgressReward
+from guidedog.envs.transforms import (
+    EpisodeStatistics,
+    FlatObservation,
+    GridDiscretisation,
+    GuideDogReward,
+    ProgressReward,
+)
 
-EVENTS = ("collision", "fell", "reached_goal", "timeout")
+EVENTS = EVENT_KEYS
+assert EVENTS == ("collision", "fell", "reached_goal", "timed_out")
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +117,68 @@ def test_grid_observation_spec():
     assert spec["cell"].is_in(torch.tensor([[19, 19]] * 5)) and not spec["cell"].is_in(torch.tensor([[20, 0]] * 5))
 
 
+# ---------------------------------------------------------------------------------------------------- observation
+def _world_values(n: int, seed: int) -> dict[str, np.ndarray]:
+    """Keys shaped as the world emits them (float64, bool events), with random values."""
+    rng = np.random.default_rng(seed)
+    values = {"gps": rng.uniform(-5, 5, (n, 2)), "goal_vector": rng.uniform(-10, 10, (n, 2)),
+              "lidar": rng.uniform(0, 4, (n, 36)), "velocity": rng.normal(0, 0.3, (n, 3)),
+              "gyro": rng.normal(0, 2, (n, 3)), "upright": rng.uniform(0.5, 1, (n, 1)),
+              "collision": rng.random((n, 1)) < 0.3, "geodesic_distance": rng.uniform(0, 20, (n, 1))}
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    values["heading"] = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    values["lidar"][:3, :5] = 4.0  # the range cap
+    return values
+
+
+def _old_flat_observation(values: dict[str, np.ndarray], max_range: float = 4.0) -> np.ndarray:
+    """The flat vector exactly as BatchedSimulator.flat_observation packed it before the keys were split out."""
+    layout = (("gps", 1 / 5.0), ("heading", 1.0), ("goal_vector", 1 / 10.0), ("lidar", None), ("velocity", 1 / 0.5),
+              ("gyro", 1 / 5.0), ("upright", 1.0), ("collision", 1.0))
+    parts = [values[k] / max_range if scale is None else values[k] * scale for k, scale in layout]
+    return np.concatenate(parts, axis=-1, dtype=np.float32)
+
+
+def test_flat_observation_is_bit_identical_to_the_old_packing():
+    values = _world_values(300, seed=2)
+    expected = _old_flat_observation(values)
+    td = TensorDict({k: torch.from_numpy(v) for k, v in values.items()}, batch_size=[300])
+    out = FlatObservation()._call(td)["observation"]
+    assert out.dtype == torch.float32 and out.shape == (300, 50)
+    np.testing.assert_array_equal(out.numpy().view(np.uint32), expected.view(np.uint32))  # every bit
+    np.testing.assert_array_equal(pack_observation(values, DEFAULT_OBSERVATION_KEYS,
+                                                   [observation_scales()[k] for k in DEFAULT_OBSERVATION_KEYS]),
+                                  expected)
+
+
+def test_flat_observation_keys_scales_and_errors():
+    td = TensorDict(gps=torch.tensor([[1.0, -2.0]], dtype=torch.float64), collision=torch.tensor([[True]]),
+                    lidar=torch.tensor([[4.0, 2.0]], dtype=torch.float64), batch_size=[1])
+    out = FlatObservation(["collision", "gps"], scales={"gps": 2.0}, out_key="flat")._call(td.clone())
+    assert out["flat"].tolist() == [[1.0, 2.0, -4.0]] and "observation" not in out.keys()
+    assert FlatObservation(["lidar"], lidar_range=8.0)._call(td.clone())["observation"].tolist() == [[0.5, 0.25]]
+    with pytest.raises(ValueError, match="no scale for observation key.*'sonar'"):
+        FlatObservation(["gps", "sonar"])
+    with pytest.raises(ValueError, match="repeat"):
+        FlatObservation(["gps", "gps"])
+    with pytest.raises(KeyError, match="'heading'"):
+        FlatObservation(["gps", "heading"])._call(td.clone())
+    unbatched = TensorDict(gps=torch.tensor([5.0, 0.0]), batch_size=[])
+    assert FlatObservation(["gps"]).forward(unbatched)["observation"].tolist() == [1.0, 0.0]
+
+
+def test_flat_observation_spec():
+    spec = Composite(gps=Unbounded(shape=(3, 2), dtype=torch.float64), collision=Categorical(2, shape=(3, 1),
+                     dtype=torch.bool), lidar=Bounded(0.0, 4.0, shape=(3, 36), dtype=torch.float64), shape=(3,))
+    out = FlatObservation(["gps", "lidar", "collision"]).transform_observation_spec(spec.clone())
+    assert out["observation"].shape == (3, 39) and out["observation"].dtype == torch.float32
+    with pytest.raises(KeyError, match="'heading'"):
+        FlatObservation(["gps", "heading"]).transform_observation_spec(spec.clone())
+    with pytest.raises(ValueError, match="lidar_range=4.0"):
+        FlatObservation(["lidar"], lidar_range=6.0).transform_observation_spec(spec.clone())
+    FlatObservation(["lidar"], scales={"lidar": 1 / 6.0}).transform_observation_spec(spec.clone())  # explicit: ok
+
+
 # ---------------------------------------------------------------------------------------------------- rewards
 def _random_reward_inputs(n: int, seed: int):
     rng = np.random.default_rng(seed)
@@ -126,26 +196,35 @@ def _random_reward_inputs(n: int, seed: int):
 
 
 @pytest.mark.parametrize(
-    "weights",
-    [{}, {"collision_reward": -7.0, "fall_reward": -3.0, "goal_reward": 42.0, "step_reward_far": -2.0,
-          "step_reward_near": -0.5}],
+    "weights", [{}, {"collision": -7.0, "fall": -3.0, "goal": 42.0, "step_far": -2.0, "step_near": -0.5}],
 )
 def test_thesis_reward_equals_events_thesis_reward(weights):
-    names = {"collision_reward": "collision", "fall_reward": "fall", "goal_reward": "goal",
-             "step_reward_far": "step_far", "step_reward_near": "step_near"}
     next_td, events, geodesic = _random_reward_inputs(400, seed=1)
     start = 23.5
-    expected = ThesisReward(**weights)(events, geodesic, start).astype(np.float32)
-    transform = GuideDogReward(**{names[k]: v for k, v in weights.items()}, start_distance=start)
+    scheme = ThesisReward(**weights)
+    expected = scheme(events, geodesic, start).astype(np.float32)
+    transform = GuideDogReward(scheme, start_distance=start)
+    assert transform.scheme is scheme  # one implementation: the transform calls the env's reward function
     out = transform._step(TensorDict(batch_size=[400]), next_td)
     assert out["reward"].dtype == torch.float32 and out["reward"].shape == (400, 1)
     np.testing.assert_array_equal(out["reward"][:, 0].numpy(), expected)
+    # a float64 distance (the env's precision) is read at float32: the same rewards as the float32 keys
+    wide = next_td.clone().set("geodesic_distance", next_td["geodesic_distance"].double())
+    np.testing.assert_array_equal(transform._step(TensorDict(batch_size=[400]), wide)["reward"][:, 0].numpy(),
+                                  expected)
+
+
+def test_thesis_reward_weights_are_checked():
+    with pytest.raises(ValueError, match="goal"):
+        ThesisReward(goal=math.nan)
+    with pytest.raises(TypeError, match="ThesisReward"):
+        GuideDogReward({"goal": 1.0}, start_distance=1.0)
 
 
 def test_thesis_reward_known_values_and_from_layout(layout):
-    reward = GuideDogReward.from_layout(layout, collision=-7.0)
+    reward = GuideDogReward.from_layout(layout, ThesisReward(collision=-7.0))
     start = float(layout.geodesic_distance(layout.start_xy))
-    assert reward.start_distance == start and reward.collision == -7.0 and reward.goal == 100.0
+    assert reward.start_distance == start and reward.scheme.collision == -7.0 and reward.scheme.goal == 100.0
     td = TensorDict(geodesic_distance=torch.tensor([[0.0], [start / 2], [start], [2 * start]]),
                     **_events([4]), batch_size=[4])
     td["collision"][0] = True
@@ -252,7 +331,8 @@ def test_episode_statistics_hand_made_sequence_with_partial_reset():
     td = stats._reset(td, reset_obs)
     assert td[ep, "steps"].tolist() == [[0.0], [2.0]] and td[ep, "return"].tolist() == [[0.0], [1.0]]
     assert td[ep, "min_clearance"].tolist() == [[2.5], [0.25]] and td[ep, "reached_goal"].tolist() == [[0.0], [0.0]]
-    nxt = step(td, [[-4.0, -4.0], [1.0, 2.0]], [2.0, 1.0], [0.5, -1.0], collision=[False, True], timeout=[False, True])
+    nxt = step(td, [[-4.0, -4.0], [1.0, 2.0]], [2.0, 1.0], [0.5, -1.0], collision=[False, True],
+                timed_out=[False, True])
     assert nxt[ep, "steps"].tolist() == [[1.0], [3.0]]
     assert nxt[ep, "return"].tolist() == [[0.5], [0.0]]
     assert nxt[ep, "collisions"].tolist() == [[0.0], [2.0]]
@@ -273,8 +353,8 @@ def test_episode_statistics_unbatched_and_missing_key():
     out = stats._step(td, nxt)
     assert out["ep", "path_length"].item() == pytest.approx(0.5) and out["ep", "fell"].item() == 1.0
     assert out["ep", "min_clearance"].item() == pytest.approx(0.7) and out["ep", "return"].shape == (1,)
-    with pytest.raises(KeyError, match="timeout"):
-        stats._step(td, nxt.exclude("timeout"))
+    with pytest.raises(KeyError, match="timed_out"):
+        stats._step(td, nxt.exclude("timed_out"))
 
 
 # ---------------------------------------------------------------------------------------------------- TorchRL wiring
@@ -337,12 +417,12 @@ class CorridorEnv(EnvBase):
         self.x = torch.where(collision, self.x, target)
         self.steps = self.steps + 1
         reached = self.x >= self.GOAL - 1e-6
-        timeout = (self.steps >= self.max_steps) & ~reached
-        out = self._observe(collision=collision, reached_goal=reached, timeout=timeout)
+        timed_out = (self.steps >= self.max_steps) & ~reached
+        out = self._observe(collision=collision, reached_goal=reached, timed_out=timed_out)
         out["reward"] = torch.zeros(*self.batch_size, 1)
         out["terminated"] = reached[..., None]
-        out["truncated"] = timeout[..., None]
-        out["done"] = (reached | timeout)[..., None]
+        out["truncated"] = timed_out[..., None]
+        out["done"] = (reached | timed_out)[..., None]
         return out
 
     def _set_seed(self, seed):
@@ -352,7 +432,8 @@ class CorridorEnv(EnvBase):
 def _stack(batch_size=(2,)):
     return TransformedEnv(
         CorridorEnv(batch_size),
-        Compose(GridDiscretisation(shape=(10, 10), heading_bins=4), ProgressReward(), EpisodeStatistics()),
+        Compose(FlatObservation(["gps", "heading", "lidar", "collision"]), GridDiscretisation(shape=(10, 10),
+                heading_bins=4), ProgressReward(), EpisodeStatistics()),
     )
 
 
@@ -363,6 +444,7 @@ def test_check_env_specs_on_transformed_env(batch_size):
     assert env.observation_spec["state"].space.n == 400
     assert ("episode", "min_clearance") in env.full_state_spec.keys(True, True)
     assert env.full_reward_spec["reward"].shape == (*batch_size, 1)
+    assert env.observation_spec["observation"].shape == (*batch_size, 2 + 2 + 4 + 1)
 
 
 def test_rollout_partial_reset_keeps_other_counters():

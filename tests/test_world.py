@@ -1,11 +1,16 @@
-"""The dm_control task: LiDAR, collision, fall, goal, timeout, pedestrians, seeding, options."""
+"""The dm_control task: LiDAR, collision, fall, goal, time-out, pedestrians, seeding, options; the torch-free
+world."""
+
+import subprocess
+import sys
+from pathlib import Path
 
 import dm_env
 import numpy as np
 import pytest
 
 import guidedog.envs as ge
-from guidedog.envs import Layout, Macro
+from guidedog.envs import EVENT_KEYS, Layout, Macro
 
 CORRIDOR = """
 ##########
@@ -38,12 +43,13 @@ def heading(obs):
 def test_specs_and_observation_keys():
     env = corridor_env()
     spec = env.action_spec()
-    assert isinstance(spec, dm_env.specs.DiscreteArray) and spec.num_values == 4
+    assert isinstance(spec, dm_env.specs.DiscreteArray) and spec.num_values == len(Macro) == 4
     ts = env.reset()
     obs = ts.observation
     for key in ("lidar", "gps", "heading", "gyro", "accelerometer", "upright", "velocity", "goal_vector", "touch",
-                "collision", "fell", "reached_goal", "timeout"):
+                *EVENT_KEYS):
         assert key in obs and np.all(np.isfinite(obs[key])), key
+    assert EVENT_KEYS == ("collision", "fell", "reached_goal", "timed_out") and "timeout" not in obs
     assert obs["lidar"].shape == (36,)
     assert "egocentric_camera" not in obs  # off by default
     assert obs["upright"][0] > 0.95
@@ -111,9 +117,8 @@ def test_tipped_robot_falls_and_terminates():
     ts = env.step(Macro.WAIT)
     assert ts.observation["fell"][0] == 1
     assert ts.last() and ts.discount == 0.0
-    assert ts.reward == pytest.approx(-50 + env.task._reward_fn.step_reward_near
-                                      + (env.task._reward_fn.step_reward_far - env.task._reward_fn.step_reward_near)
-                                      * 1.0, abs=10)
+    scheme = env.task._reward_fn
+    assert ts.reward == pytest.approx(-50 + scheme.step_near + (scheme.step_far - scheme.step_near) * 1.0, abs=10)
 
 
 def test_robot_on_the_goal_terminates_with_goal_reward():
@@ -126,12 +131,12 @@ def test_robot_on_the_goal_terminates_with_goal_reward():
     assert ts.reward == pytest.approx(100 - 1, abs=0.5)  # goal bonus plus the near-goal step penalty
 
 
-def test_timeout_truncates():
+def test_time_limit_truncates():
     env = corridor_env(time_limit=3)
     env.reset()
     steps = [env.step(Macro.WAIT) for _ in range(3)]
     assert [s.last() for s in steps] == [False, False, True]
-    assert steps[-1].observation["timeout"][0] == 1 and steps[-1].discount == 1.0
+    assert steps[-1].observation["timed_out"][0] == 1 and steps[-1].discount == 1.0
     assert env.step(Macro.WAIT).first()  # dm_env restarts after LAST
 
 
@@ -190,6 +195,12 @@ def test_unknown_option_and_bad_values_are_clear_errors():
         ge.load("simple", num_beams=0)
     with pytest.raises(ValueError, match="time_limit"):
         ge.load("simple", time_limit=-1)
+    # the thesis reward's weights are thesis_* world options: collision_reward & co. are the progress reward's keys
+    with pytest.raises(TypeError, match="unknown world option 'collision_reward'"):
+        ge.load("simple", collision_reward=-1.0)
+    with pytest.raises(ValueError, match="thesis reward goal"):
+        ge.load("simple", thesis_goal=float("nan"))
+    assert ge.load("simple", thesis_collision=-7.0).task._reward_fn == ge.ThesisReward(collision=-7.0)
     env = corridor_env()
     env.reset()
     with pytest.raises(ValueError, match="macro index"):
@@ -238,3 +249,14 @@ def test_pedestrian_yields_to_a_robot_in_its_way(yield_distance, waits):
     env.step(Macro.WAIT)
     moved = np.linalg.norm(env.physics.data.ptr.qpos[idx.ped_qpos[0]] - start)
     assert (moved < 0.05) == waits
+
+
+def test_the_world_imports_no_torch():
+    """The dm_env / gymnasium world, its layouts and the flat packing load without torch (a fresh interpreter)."""
+    code = ("import sys; import guidedog.envs.layout, guidedog.envs.task, guidedog.envs.gym, guidedog.envs.flat, "
+            "guidedog.envs.simulator, guidedog.envs.oracle, guidedog.envs.draw; "
+            "import guidedog.envs as ge; ge.load('simple').reset(); "
+            "print(sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -1,16 +1,27 @@
-"""Env-side pieces every algorithm shares: reward scheme, curriculum and episode-statistics transforms."""
+"""Env-side pieces every algorithm shares: observation keys, reward scheme, curriculum and statistics transforms."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from guidedog.config import RunConfig, option
+from guidedog.config import ConfigError, RunConfig, option
+from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, resolve_scales
+from guidedog.envs.transforms import (
+    EpisodeStatistics,
+    FlatObservation,
+    GridDiscretisation,
+    GuideDogReward,
+    ProgressReward,
+)
 
 
 @dataclass
 class NavigationConfig(RunConfig):
-    """Reward scheme and start curriculum (env-level choices every algorithm exposes)."""
+    """Observation keys, reward scheme and start curriculum (env-level choices every algorithm exposes)."""
 
+    observation_keys: tuple[str, ...] = option(DEFAULT_OBSERVATION_KEYS, "env keys packed, in order and scaled, "
+                                               "into the flat observation the networks read (drop gps for a "
+                                               "map-free agent)")
     reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)")
     progress_scale: float = option(1.0, "progress reward per metre of geodesic distance gained")
     step_cost: float = option(0.01, "progress scheme: cost per macro-step")
@@ -23,14 +34,23 @@ class NavigationConfig(RunConfig):
     curriculum_cells: str = option("route", "where a curriculum start lies: route (a cell of the A* route) | free "
                                             "(any free cell that reaches the goal, so side passages too)")
 
+    def __post_init__(self):
+        super().__post_init__()
+        self.observation_keys = tuple(self.observation_keys)
+        try:
+            resolve_scales(self.observation_keys)  # every key needs a scale (guidedog.envs.flat)
+        except ValueError as e:
+            raise ConfigError(f"config key 'observation_keys': {e}") from None
+
 
 def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, heading_bins: int = 8,
                    grid_subdivisions: int = 1) -> list:
-    """[GridDiscretisation?, reward transform, EpisodeStatistics] for ``cfg``."""
-    from guidedog.envs.transforms import EpisodeStatistics, GridDiscretisation, GuideDogReward, ProgressReward
-
-    transforms = ([GridDiscretisation.from_layout(layout, heading_bins=heading_bins, subdivisions=grid_subdivisions)]
-                  if grid_state else [])
+    """[FlatObservation, GridDiscretisation?, reward transform, EpisodeStatistics] for ``cfg``: every algorithm's
+    env has "observation" (the flat vector of ``cfg.observation_keys``)."""
+    transforms = [FlatObservation(cfg.observation_keys)]
+    if grid_state:
+        transforms.append(GridDiscretisation.from_layout(layout, heading_bins=heading_bins,
+                                                         subdivisions=grid_subdivisions))
     if cfg.reward == "progress":
         transforms.append(ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost,
                                          collision=cfg.collision_reward, fall=cfg.fall_reward, goal=cfg.goal_reward))

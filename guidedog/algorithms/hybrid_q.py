@@ -1,6 +1,6 @@
 """Hybrid Q-learning (the thesis's future work): a Q-table on the grid state plus a neural residual on the observation.
 
-``Q(s, a) = T[grid state, a] + f_theta(observation)[a]``; one TD target trains both, the table in place with step
+``Q(s, a) = T[grid state, a] + f_theta(local observation)[a]``; one TD target trains both, the table in place with step
 size alpha (tabular Q-learning's fast credit assignment), the residual by gradient descent (it sees the LiDAR, so
 the pedestrians a grid state cannot). The table can start from the A* distance to the goal. See docs/hybrid_q.md.
 """
@@ -9,12 +9,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.modules import EGreedyModule, QValueModule
+from torchrl.objectives import SoftUpdate
+
 from guidedog.algorithms.common import linear
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.q import QConfig
 from guidedog.algorithms.q import transforms as q_transforms
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
+from guidedog.envs import resolve_layout
+from guidedog.envs.transforms import FlatObservation, GridDiscretisation
+from guidedog.modules.hybrid_q import HybridQ, distance_prior
+from guidedog.objectives.hybrid_q import HybridQLoss
 
 
 @dataclass
@@ -44,32 +53,31 @@ class HybridQConfig(QConfig):
     learning_starts: int = option(0, "random-action frames before learning (replay_size > 0)")
 
 
-transforms = q_transforms  # the same grid state, reward and statistics as tabular q
-
 PLACE_FEATURES = ("gps", "heading", "goal_vector")  # what the grid state already encodes
+LOCAL_OBSERVATION = "local_observation"  # the residual's input with residual_inputs=local
 
 
-def local_features(env) -> list[int]:
-    """Indices of the flat observation outside :data:`PLACE_FEATURES` (its layout: the simulator's FLAT_LAYOUT)."""
-    from guidedog.envs.simulator import FLAT_LAYOUT
+def local_keys(cfg: HybridQConfig) -> tuple[str, ...]:
+    """The observation keys outside :data:`PLACE_FEATURES` (by default lidar, velocity, gyro, upright, collision):
+    what the residual reads with ``residual_inputs=local``, scaled as in the flat observation."""
+    keys = tuple(k for k in cfg.observation_keys if k not in PLACE_FEATURES)
+    if not keys:
+        raise ValueError(f"residual_inputs=local needs an observation key besides {PLACE_FEATURES}; "
+                         f"observation_keys={cfg.observation_keys}")
+    return keys
 
-    spec = env.observation_spec
-    indices, offset = [], 0
-    for key, _ in FLAT_LAYOUT:
-        size = int(spec[key].shape[-1]) if spec[key].shape[spec.ndim:] else 1
-        if key not in PLACE_FEATURES:
-            indices.extend(range(offset, offset + size))
-        offset += size
-    total = int(spec["observation"].shape[-1])
-    if offset != total:
-        raise ValueError(f"the flat observation has {total} entries but FLAT_LAYOUT adds up to {offset}")
-    return indices
+
+def transforms(cfg: HybridQConfig, layout) -> list:
+    """Tabular q's (the same flat observation, grid state, reward and statistics) plus, with
+    ``residual_inputs=local``, the residual's own flat vector "local_observation" of :func:`local_keys`."""
+    out = q_transforms(cfg, layout)
+    if cfg.residual_inputs == "local":
+        out.insert(1, FlatObservation(local_keys(cfg), out_key=LOCAL_OBSERVATION))
+    return out
 
 
 def grid_of(env):
     """The :class:`~guidedog.envs.transforms.GridDiscretisation` among ``env``'s transforms."""
-    from guidedog.envs.transforms import GridDiscretisation
-
     transform = getattr(env, "transform", None)
     candidates = list(transform) if transform is not None and hasattr(transform, "__iter__") else [transform]
     for t in candidates:
@@ -79,33 +87,27 @@ def grid_of(env):
 
 
 def build(cfg: HybridQConfig, env) -> OffPolicyParts:
-    import torch
-    from tensordict.nn import TensorDictSequential
-    from torchrl.modules import EGreedyModule, QValueModule
-
-    from guidedog.envs import resolve_layout
-    from guidedog.modules.hybrid_q import HybridQ, distance_prior
-    from guidedog.objectives.hybrid_q import HybridQLoss, TargetUpdater
-
     if cfg.residual_inputs not in ("local", "all"):
         raise ValueError(f"residual_inputs must be 'local' or 'all', got {cfg.residual_inputs!r}")
     if cfg.target_tau < 0 or cfg.target_tau > 1:
         raise ValueError(f"target_tau must be in [0, 1], got {cfg.target_tau}")
     num_states = int(env.observation_spec["state"].space.n)
-    obs_size = int(env.observation_spec["observation"].shape[-1])
+    observation_key = LOCAL_OBSERVATION if cfg.residual_inputs == "local" else "observation"
+    if observation_key not in env.observation_spec.keys():
+        raise ValueError(f"hybrid_q with residual_inputs={cfg.residual_inputs} reads {observation_key!r}, which the "
+                         "env lacks: build it with this algorithm's transforms()")
+    obs_size = int(env.observation_spec[observation_key].shape[-1])
     num_actions = int(env.action_spec.n)
     qnet = HybridQ(num_states, obs_size, num_actions, hidden=tuple(cfg.hidden), init=cfg.init,
-                   residual_bound=cfg.residual_bound,
-                   features=local_features(env) if cfg.residual_inputs == "local" else None)
+                   residual_bound=cfg.residual_bound, observation_key=observation_key)
     if cfg.astar_init:
         prior = distance_prior(resolve_layout(cfg.layout), grid_of(env), scale=cfg.astar_scale)
         qnet.init_table_from(prior + cfg.init)
     greedy = TensorDictSequential(qnet, QValueModule(spec=env.action_spec_unbatched))
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
-    loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, target_tau=cfg.target_tau or None,
-                       loss_function=cfg.loss, coupling=cfg.coupling,
-                       next_action=cfg.next_action)
+    loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, delay_residual=cfg.target_tau > 0,
+                       loss_function=cfg.loss, coupling=cfg.coupling, next_action=cfg.next_action)
     optimizer = torch.optim.Adam(qnet.residual.parameters(), lr=cfg.lr)
 
     def schedules(frames: int) -> dict:
@@ -114,14 +116,15 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
         return {"epsilon": float(explore.eps), "lr": cfg.lr, "alpha": loss.alpha}
 
     modules = {"qtable": qnet.qtable, "residual": qnet.residual, "explore": explore}
-    if loss.target_residual is not None:
-        modules["residual_target"] = loss.target_residual
+    target = None
+    if loss.delay_residual:  # joint coupling: a Polyak-averaged target copy of the residual, moved by SoftUpdate
+        target = SoftUpdate(loss, tau=cfg.target_tau)
+        modules["residual_target"] = loss.target_residual_params
     online = cfg.replay_size == 0
     return OffPolicyParts(
         policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss, modules=modules,
-        frames_per_batch=cfg.frames_per_batch or cfg.num_envs, optimizer=optimizer,
-        target_updater=TargetUpdater(loss) if loss.target_residual is not None else None, exploration=explore,
-        replay_size=cfg.replay_size, batch_size=cfg.batch_size,
+        frames_per_batch=cfg.frames_per_batch or cfg.num_envs, optimizer=optimizer, target_updater=target,
+        exploration=explore, replay_size=cfg.replay_size, batch_size=cfg.batch_size,
         updates_per_batch=1 if online else cfg.updates_per_batch,
         learning_starts=0 if online else cfg.learning_starts, schedules=schedules,
         online_update=True, replay_keys=list(loss.in_keys),  # with replay: the fresh batch, then replayed ones

@@ -1,7 +1,8 @@
 """The batched TorchRL environment: ``make_env(layout, num_envs)`` -> an ``EnvBase`` with ``batch_size=[N]``.
 
 A thin TensorDict adapter over :class:`~guidedog.envs.simulator.BatchedSimulator`: TorchRL's fixed cost is paid
-once per macro-step for all N robots, and the physics of all N runs in C on a thread pool.
+once per macro-step for all N robots, and the physics of all N runs in C on a thread pool. It emits named keys
+only; :class:`~guidedog.envs.transforms.FlatObservation` builds the flat vector a network reads.
 """
 
 from __future__ import annotations
@@ -12,19 +13,31 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from guidedog.envs.events import EVENT_KEYS
+from guidedog.envs.gait import Macro
 from guidedog.envs.layout import Layout
-from guidedog.envs.simulator import EVENT_KEYS, BatchedSimulator, Randomisation, ResetDistribution
+from guidedog.envs.simulator import BatchedSimulator, Randomisation, ResetDistribution
 
 _NOT_OBSERVATIONS = ("reward", "terminated", "truncated")
+RESET_PROBABILITY = "reset_probability"  # state key: the curriculum start probability, read at reset
+
 
 class GuideDogEnv(EnvBase):
     """The guide-dog world for ``num_envs`` robots as a TorchRL environment.
 
-    Keys: "lidar", "gps", "heading" (cos, sin), "gyro", "accelerometer", "upright", "velocity", "goal_vector"
-    (egocentric), "touch", "geodesic_distance" (metres to the goal along the grid), the events "collision",
-    "fell", "reached_goal", "timeout" (bool), and "observation": a flat float vector of the scaled
-    gps, heading, goal vector, LiDAR, velocity, gyro, upright and collision bit. The action is a
-    ``Categorical(4)`` macro index. Reward: the thesis scheme (swap it with a reward transform).
+    Observation keys, each its own entry at the world's float64 precision (what a network reads is built from
+    them by :class:`~guidedog.envs.transforms.FlatObservation`): "lidar", "gps", "heading" (cos, sin), "gyro",
+    "accelerometer", "upright", "velocity", "goal_vector" (egocentric), "touch", "geodesic_distance" (metres to
+    the goal along the grid) and the bool events "collision", "fell", "reached_goal", "timed_out". The action is
+    a ``Categorical(len(Macro))`` macro index. Reward: the thesis scheme (:class:`~guidedog.envs.ThesisReward`;
+    swap it with a reward transform).
+
+    State key "reset_probability" (float32 ``(N, 1)`` in [0, 1]): the probability that a sub-env's episode
+    starts at a curriculum cell (the reset distribution's mode says which) instead of the fixed start. Every
+    reset reports the probability in force for each sub-env (0 when the mode is "start"). Given in the input of
+    ``reset`` or ``step`` (a policy module that writes it each step: TorchRL carries state keys from step to
+    step, in collector workers too), it is the probability of the next reset of each sub-env, auto-resets
+    included; until one is given, ``reset_distribution.probability``.
     """
 
     batch_locked = True
@@ -47,6 +60,7 @@ class GuideDogEnv(EnvBase):
         self.sim = BatchedSimulator(layout, num_envs=num_envs, seed=seed, num_threads=num_threads, reset=reset,
                                     randomisation=randomisation, **options)
         super().__init__(device=device, batch_size=torch.Size([self.sim.num_envs]))
+        self._requested_probability: np.ndarray | None = None  # the last "reset_probability" input, per sub-env
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -60,13 +74,16 @@ class GuideDogEnv(EnvBase):
             if dtype == np.bool_:
                 obs[key] = Categorical(2, shape=(n, *shape), dtype=torch.bool, device=self.device)
             elif key == "lidar":
-                obs[key] = Bounded(0.0, self.sim.lidar_cfg.max_range, shape=(n, *shape), dtype=torch.float32,
+                obs[key] = Bounded(0.0, self.sim.lidar_cfg.max_range, shape=(n, *shape), dtype=torch.float64,
                                    device=self.device)
             else:
-                obs[key] = Unbounded(shape=(n, *shape), dtype=torch.float32, device=self.device)
-        obs["observation"] = Unbounded(shape=(n, self.sim.flat_size), dtype=torch.float32, device=self.device)
+                obs[key] = Unbounded(shape=(n, *shape), dtype=torch.float64, device=self.device)
         self.observation_spec = Composite(obs, shape=(n,), device=self.device)
-        self.action_spec = Categorical(4, shape=(n,), dtype=torch.int64, device=self.device)
+        self.state_spec = Composite(
+            {RESET_PROBABILITY: Bounded(0.0, 1.0, shape=(n, 1), dtype=torch.float32, device=self.device)},
+            shape=(n,), device=self.device,
+        )
+        self.action_spec = Categorical(len(Macro), shape=(n,), dtype=torch.int64, device=self.device)
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(
             {k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device)
@@ -80,17 +97,13 @@ class GuideDogEnv(EnvBase):
 
     @property
     def reset_distribution(self) -> ResetDistribution:
-        """Mutable: e.g. ``env.reset_distribution.probability = 0.2`` anneals a start curriculum."""
+        """Mode, band and default probability of the curriculum starts; the "reset_probability" input, once
+        given, overrides the probability."""
         return self.sim.reset_distribution
 
     # ------------------------------------------------------------------ TorchRL hooks
     def _to_tensordict(self, values: dict[str, np.ndarray], with_reward: bool) -> TensorDict:
-        out = {}
-        for key, value in values.items():
-            if key in _NOT_OBSERVATIONS:
-                continue
-            out[key] = torch.from_numpy(value if value.dtype == np.bool_ else value.astype(np.float32))
-        out["observation"] = torch.from_numpy(self.sim.flat_observation(values))
+        out = {key: torch.from_numpy(value) for key, value in values.items() if key not in _NOT_OBSERVATIONS}
         terminated = torch.from_numpy(values["terminated"])
         truncated = torch.from_numpy(values["truncated"])
         out["terminated"], out["truncated"], out["done"] = terminated, truncated, terminated | truncated
@@ -98,19 +111,35 @@ class GuideDogEnv(EnvBase):
             out["reward"] = torch.from_numpy(values["reward"].astype(np.float32))
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
+    def _remember_probability(self, tensordict: TensorDictBase | None) -> None:
+        value = None if tensordict is None else tensordict.get(RESET_PROBABILITY, None)
+        if value is not None:
+            self._requested_probability = value.detach().reshape(self.sim.num_envs).cpu().numpy().astype(float)
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         ids = None
         if tensordict is not None and "_reset" in tensordict.keys():
             ids = np.flatnonzero(tensordict.get("_reset").reshape(self.sim.num_envs).cpu().numpy())
-        values = self.sim.reset(ids)
+        # an auto-reset (step_and_maybe_reset) passes only "_reset": the probability then comes from the last step
+        self._remember_probability(tensordict)
+        requested = self._requested_probability
+        probability = None
+        if requested is not None:
+            probability = requested if ids is None else requested[ids]
+        values = self.sim.reset(ids, probability=probability)
         values["terminated"] = np.zeros_like(values["terminated"])
         values["truncated"] = np.zeros_like(values["truncated"])
-        return self._to_tensordict(values, with_reward=False)
+        out = self._to_tensordict(values, with_reward=False)
+        start = torch.from_numpy(self.sim.start_probability.astype(np.float32)).reshape(self.sim.num_envs, 1)
+        out.set(RESET_PROBABILITY, start.to(self.device))
+        return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
         if action.dtype.is_floating_point:
-            raise TypeError(f"action must be integer macro indices (Categorical(4)), got dtype {action.dtype}")
+            raise TypeError(f"action must be integer macro indices (Categorical({len(Macro)})), got dtype "
+                            f"{action.dtype}")
+        self._remember_probability(tensordict)
         values = self.sim.step(action.reshape(self.sim.num_envs).cpu().numpy())
         return self._to_tensordict(values, with_reward=True)
 
@@ -124,4 +153,4 @@ def make_env(layout: str | Layout = "simple", num_envs: int = 1, seed: int | Non
     return GuideDogEnv(layout, num_envs=num_envs, seed=seed, **options)
 
 
-__all__ = ["EVENT_KEYS", "GuideDogEnv", "Randomisation", "ResetDistribution", "make_env"]
+__all__ = ["EVENT_KEYS", "RESET_PROBABILITY", "GuideDogEnv", "Randomisation", "ResetDistribution", "make_env"]

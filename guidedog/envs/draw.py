@@ -12,11 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from guidedog.envs.layout import Layout, builtin_names
+from guidedog.envs.oracle import centred_route
+from guidedog.envs.task import load
 
 
 def draw_layout(layout: Layout, ax=None, route: bool = True, pedestrians: bool = True, trajectories=(),
                 title: str | None = None):
     """Draw ``layout`` on a matplotlib axis (made if not given); ``trajectories``: iterables of (T, 2) xy."""
+    # matplotlib loads on first drawing: the world itself needs no plotting library (and main picks its backend)
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
@@ -26,8 +29,6 @@ def draw_layout(layout: Layout, ax=None, route: bool = True, pedestrians: bool =
     ax.imshow(layout.walls, cmap="Greys", vmin=0, vmax=1.4, extent=(-w / 2, w / 2, -h / 2, h / 2),
               interpolation="nearest")
     if route:
-        from guidedog.envs.oracle import centred_route
-
         pts = layout.cell_to_world(np.array(layout.shortest_path()))
         ax.plot(pts[:, 0], pts[:, 1], ":", color="tab:blue", lw=1, label=f"A* route ({len(pts)} cells)")
         c = centred_route(layout)
@@ -61,13 +62,11 @@ def render_top_down(env, size: int = 400) -> np.ndarray:
 
 
 def main(out_dir: str) -> None:
-    import matplotlib
+    import matplotlib  # lazy, as in draw_layout: the backend must be chosen before pyplot loads
 
     matplotlib.use("Agg")
     import imageio.v3 as iio
     import matplotlib.pyplot as plt
-
-    from guidedog.envs.task import load
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

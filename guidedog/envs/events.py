@@ -6,9 +6,15 @@ env compute exactly the same events from the same physics quantities.
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+EVENT_KEYS = ("collision", "fell", "reached_goal", "timed_out")  # the bool events of every macro-step
 
 
 @dataclass(frozen=True)
@@ -17,7 +23,7 @@ class EventConfig:
 
     goal_radius: metres from the goal cell centre that count as arrival (a cell is 0.5 m wide).
     fall_upright: the torso's up-vector z below this is a fall (0.5 = tilted more than 60 degrees).
-    time_limit: macro-actions per episode before a timeout (a truncation, not a termination).
+    time_limit: macro-actions per episode before the episode is timed out (a truncation, not a termination).
     """
 
     goal_radius: float = 0.3
@@ -84,7 +90,7 @@ def detect_events(
     """The events of one macro-step for a batch of robots.
 
     ``steps`` counts macro-steps taken in the episode including this one. A fall or NaN state beats arrival;
-    timeout only applies when nothing terminated the episode.
+    ``timed_out`` only applies when nothing terminated the episode.
     """
     xy = np.asarray(xy, dtype=float)
     upright = np.asarray(upright, dtype=float)
@@ -93,32 +99,50 @@ def detect_events(
     dist = np.linalg.norm(xy - np.asarray(goal_xy), axis=-1)
     reached = (dist < cfg.goal_radius) & ~fell
     terminated = fell | reached
-    timeout = (np.asarray(steps) >= cfg.time_limit) & ~terminated
+    timed_out = (np.asarray(steps) >= cfg.time_limit) & ~terminated
     return {
         "collision": np.asarray(collided, dtype=bool),
         "fell": fell,
         "reached_goal": reached,
-        "timeout": timeout,
+        "timed_out": timed_out,
         "terminated": terminated,
-        "truncated": timeout,
+        "truncated": timed_out,
         "goal_distance": np.where(np.isfinite(dist), dist, np.inf),
     }
 
 
 @dataclass(frozen=True)
 class ThesisReward:
-    """The thesis's reward: collision -100, fall -50, goal +100, and a step penalty from ``step_reward_far`` at the
-    start to ``step_reward_near`` at the goal, interpolated by geodesic (wall-aware) distance."""
+    """The thesis's reward, the one implementation of it: the dm_control task's and the batched env's reward, and
+    what :class:`~guidedog.envs.transforms.GuideDogReward` computes from TensorDict keys.
 
-    collision_reward: float = -100.0
-    fall_reward: float = -50.0
-    goal_reward: float = 100.0
-    step_reward_far: float = -10.0
-    step_reward_near: float = -1.0
+    ``reward = step + collision * [collision] + fall * [fell] + goal * [reached_goal]``, where the step penalty
+    goes linearly from ``step_far`` at geodesic (wall-aware) distance ``>= start_geodesic`` to ``step_near`` at
+    the goal; a non-finite distance counts as far. Float64 maths on numpy arrays.
 
-    def __call__(self, events: dict[str, np.ndarray], geodesic: np.ndarray, start_geodesic: float) -> np.ndarray:
+    As world options (``load(...)``, ``make_env(...)``) the fields are spelled ``thesis_collision``,
+    ``thesis_fall``, ``thesis_goal``, ``thesis_step_far`` and ``thesis_step_near`` (:data:`WORLD_OPTION_PREFIX`),
+    so they never share a name with the progress reward's config keys (``collision_reward``, ...).
+    """
+
+    collision: float = -100.0
+    fall: float = -50.0
+    goal: float = 100.0
+    step_far: float = -10.0
+    step_near: float = -1.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, numbers.Real) and math.isfinite(value)):
+                raise ValueError(f"thesis reward {f.name} must be a finite number, got {value!r}")
+
+    def __call__(self, events: Mapping[str, np.ndarray], geodesic: np.ndarray, start_geodesic: float) -> np.ndarray:
         frac = np.clip(np.asarray(geodesic, dtype=float) / max(start_geodesic, 1e-9), 0.0, 1.0)
         frac = np.where(np.isfinite(frac), frac, 1.0)
-        reward = self.step_reward_near + (self.step_reward_far - self.step_reward_near) * frac
-        reward = reward + self.collision_reward * events["collision"] + self.fall_reward * events["fell"]
-        return reward + self.goal_reward * events["reached_goal"]
+        reward = self.step_near + (self.step_far - self.step_near) * frac
+        reward = reward + self.collision * events["collision"] + self.fall * events["fell"]
+        return reward + self.goal * events["reached_goal"]
+
+
+WORLD_OPTION_PREFIX = "thesis_"  # ThesisReward's fields as world options: thesis_collision, thesis_fall, ...

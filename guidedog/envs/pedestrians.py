@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dm_control import composer
+from dm_control import composer, mjcf
 
 from guidedog.envs.arena import OBSTACLE_GROUP
 from guidedog.envs.layout import Layout
@@ -42,8 +42,6 @@ class Pedestrian(composer.Entity):
 
     def _build(self, name: str = "pedestrian", radius: float = PEDESTRIAN_RADIUS,
                height: float = PEDESTRIAN_HEIGHT, mass: float = PEDESTRIAN_MASS, max_force: float = 400.0):
-        from dm_control import mjcf
-
         self._mjcf_root = mjcf.RootElement(model=name)
         self._body = self._mjcf_root.worldbody.add("body", name="body")
         self._joints = [

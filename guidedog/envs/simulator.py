@@ -4,6 +4,7 @@ One compiled world model, ``mujoco.batch.Batch`` running the N simulations on a 
 one ``Batch.rollout`` of the precomputed control tables (no Python per physics step), the LiDAR one
 ``Batch.ray`` for all robots, and events/observations the same vectorised functions the dm_control task uses,
 so with ``num_envs=1`` and the same seed and actions this reproduces ``guidedog.envs.load(...)`` step for step.
+It returns named keys only; the flat vector a network reads is :func:`guidedog.envs.flat.pack_observation`'s.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import mujoco.batch
 import numpy as np
 
 from guidedog.envs.events import (
+    EVENT_KEYS,
     clip_ranges,
     detect_events,
     egocentric,
@@ -33,20 +35,7 @@ from guidedog.envs.lidar import LidarConfig
 from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading, yaw_quat
 from guidedog.envs.world import LIDAR_GEOMGROUP, World, WorldIndex
 
-EVENT_KEYS = ("collision", "fell", "reached_goal", "timeout")
 SPAWN_CLEARANCE = 0.8  # metres between a curriculum start and any pedestrian (radius 0.2 + robot + margin)
-
-# Fixed scales of the flat observation vector (roughly unit range, so no running normaliser is needed).
-FLAT_LAYOUT = (
-    ("gps", 1 / 5.0),  # metres; the arena spans [-5, 5]: in a fixed maze the policy needs to know where it is
-    ("heading", 1.0),
-    ("goal_vector", 1 / 10.0),
-    ("lidar", None),  # divided by the range cap
-    ("velocity", 1 / 0.5),
-    ("gyro", 1 / 5.0),
-    ("upright", 1.0),
-    ("collision", 1.0),  # "collided last step": without it a blocked step returns the same observation
-)
 
 
 @dataclass
@@ -56,7 +45,8 @@ class ResetDistribution:
 
     mode "route": a cell of the A* route (not the goal cell). mode "band": any free cell whose geodesic distance
     to the goal lies in ``band`` metres (the start is then moved up to a quarter cell away from walls, so it may
-    sit in a neighbouring cell). Change ``probability`` during training to anneal a curriculum.
+    sit in a neighbouring cell). ``probability`` is the default; :meth:`BatchedSimulator.reset` takes one per
+    sub-env instead (how the TorchRL env's "reset_probability" input anneals a curriculum).
     """
 
     mode: str = "start"
@@ -126,6 +116,7 @@ class BatchedSimulator:
         self._xpos, self._sensordata = self.batch.bind("xpos"), self.batch.bind("sensordata")
         n, p = self.num_envs, self.world.routes.count
         self.steps = np.zeros(n, dtype=np.int64)
+        self.start_probability = np.zeros(n)  # the curriculum probability each sub-env's episode started with
         self.ped_targets = np.zeros((n, p), dtype=np.int64)
         self.ped_speeds = np.zeros((n, p))
         self._base_friction = self.model.geom_friction.copy()
@@ -155,16 +146,32 @@ class BatchedSimulator:
         self.rngs = [np.random.RandomState((base + i) % 2**32) for i in range(self.num_envs)]
 
     # ------------------------------------------------------------------ reset
-    def reset(self, ids=None) -> dict[str, np.ndarray]:
-        """Reset the sub-envs ``ids`` (all if None); returns the observation of every sub-env."""
+    def reset(self, ids=None, probability=None) -> dict[str, np.ndarray]:
+        """Reset the sub-envs ``ids`` (all if None); returns the observation of every sub-env.
+
+        ``probability``: one curriculum start probability per id (or one for all of them) in place of
+        ``reset_distribution.probability``; ignored, like that one, when the distribution's mode is "start".
+        """
         ids = np.arange(self.num_envs) if ids is None else np.asarray(ids, dtype=np.int64).reshape(-1)
         if ids.size == 0:
             return self.observation()
+        dist = self.reset_distribution
+        if probability is None:
+            probability = np.full(len(ids), dist.probability)
+        else:
+            probability = np.asarray(probability, dtype=float).reshape(-1)
+            if probability.size not in (1, ids.size):
+                raise ValueError(f"expected one reset probability per reset sub-env ({ids.size}) or one for all, "
+                                 f"got {probability.size}")
+            probability = np.broadcast_to(probability, ids.shape)
+            if not np.all((probability >= 0.0) & (probability <= 1.0)):
+                raise ValueError(f"reset probabilities must be in [0, 1], got {probability}")
+        self.start_probability[ids] = 0.0 if dist.mode == "start" else probability
         idx = self.index
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         for i in ids:
             positions, targets, speeds = self.world.routes.sample(self.rngs[i])
-            xy, yaw = self._sample_start(self.rngs[i], positions[0])
+            xy, yaw = self._sample_start(self.rngs[i], positions[0], self.start_probability[i])
             self._qpos[i, idx.robot_qpos] = np.concatenate([xy, [self.world.robot.standing_height], yaw_quat(yaw)])
             self._qvel[i, idx.robot_qvel] = 0.0
             if self.world.routes.count:
@@ -185,12 +192,13 @@ class BatchedSimulator:
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))
         return self.observation()
 
-    def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray) -> tuple[np.ndarray, float]:
-        """The fixed start, or a curriculum start at least ``SPAWN_CLEARANCE`` from every pedestrian (a
-        robot spawned inside one would be thrown over); after 20 crowded draws, the fixed start."""
+    def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray,
+                      probability: float) -> tuple[np.ndarray, float]:
+        """The fixed start, or with ``probability`` a curriculum start at least ``SPAWN_CLEARANCE`` from every
+        pedestrian (a robot spawned inside one would be thrown over); after 20 crowded draws, the fixed start."""
         dist = self.reset_distribution
         # the draw is consumed only when a curriculum is on, so the default stream matches load(seed)
-        if dist.mode == "start" or rng.uniform() >= dist.probability:
+        if dist.mode == "start" or rng.uniform() >= probability:
             return self.layout.start_xy, self.start_yaw
         if dist.mode == "route":
             candidates = self._route_points
@@ -289,16 +297,6 @@ class BatchedSimulator:
         pnt = np.broadcast_to(origin[:, None, :], vec.shape)
         dist, _ = self.batch.ray(pnt, vec, geomgroup=LIDAR_GEOMGROUP, ids=ids)
         return clip_ranges(dist, cfg.max_range)
-
-    def flat_observation(self, values: dict[str, np.ndarray]) -> np.ndarray:
-        """The (N, flat_size) float32 vector of :data:`FLAT_LAYOUT` from a :meth:`step` / :meth:`reset` dict."""
-        parts = [values[k] / self.lidar_cfg.max_range if scale is None else values[k] * scale
-                 for k, scale in FLAT_LAYOUT]
-        return np.concatenate(parts, axis=-1, dtype=np.float32)
-
-    @property
-    def flat_size(self) -> int:
-        return sum(int(np.prod(self.observation_shapes[k][0])) for k, _ in FLAT_LAYOUT)
 
     def observation(self) -> dict[str, np.ndarray]:
         """The latest values for all sub-envs (copies)."""

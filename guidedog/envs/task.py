@@ -17,6 +17,8 @@ from dm_control.composer.observation import observable
 from dm_env import specs
 
 from guidedog.envs.events import (
+    EVENT_KEYS,
+    WORLD_OPTION_PREFIX,
     EventConfig,
     ThesisReward,
     detect_events,
@@ -110,7 +112,7 @@ class Navigate(composer.Task):
         self._obs_keys = {
             "lidar": (self._lidar_cfg.num_beams,), "gps": (2,), "heading": (2,), "gyro": (3,),
             "accelerometer": (3,), "upright": (1,), "velocity": (3,), "goal_vector": (2,), "touch": (4,),
-            "collision": (1,), "fell": (1,), "reached_goal": (1,), "timeout": (1,),
+            **{key: (1,) for key in EVENT_KEYS},
         }
         self._obs = {key: np.zeros(shape) for key, shape in self._obs_keys.items()}  # specs before a reset
         self._task_observables = {}
@@ -231,14 +233,14 @@ class Navigate(composer.Task):
             "velocity": sd[idx.sensor[robot.velocimeter.full_identifier]].copy(),
             "goal_vector": egocentric(np.asarray(self._layout.goal_xy)[None] - xy, heading)[0],
             "touch": np.concatenate([sd[idx.sensor[s.full_identifier]] for s in robot.touch_sensors]),
-            **{k: events[k].astype(float) for k in ("collision", "fell", "reached_goal", "timeout")},
+            **{k: events[k].astype(float) for k in EVENT_KEYS},
         }
         self._reward = float(self._reward_fn(events, self._layout.geodesic_distance(xy), self._start_geodesic)[0])
 
     # ------------------------------------------------------------------ outcome
     @property
     def events(self) -> dict[str, np.ndarray]:
-        """This macro-step's events (batch of one): collision, fell, reached_goal, timeout, ..."""
+        """This macro-step's events (batch of one): collision, fell, reached_goal, timed_out, ..."""
         return self._events
 
     def get_reward(self, physics):
@@ -251,12 +253,15 @@ class Navigate(composer.Task):
         return 0.0 if self._events["terminated"][0] else 1.0
 
 
-_TASK_OPTIONS = {f.name: cls for cls in (GaitConfig, EventConfig, LidarConfig, ThesisReward, CrowdConfig)
-                 for f in dataclasses.fields(cls)}
+_OPTION_GROUPS = {"gait": GaitConfig, "events": EventConfig, "lidar": LidarConfig, "reward": ThesisReward,
+                  "crowd": CrowdConfig}
+# world option name -> (config class, field); the thesis reward's fields carry a prefix (thesis_collision, ...)
+_TASK_OPTIONS = {(WORLD_OPTION_PREFIX if cls is ThesisReward else "") + f.name: (cls, f.name)
+                 for cls in _OPTION_GROUPS.values() for f in dataclasses.fields(cls)}
 
 
 def split_options(options: Mapping) -> dict:
-    """Route flat keyword options (``time_limit=300, num_beams=64``) to the config dataclasses.
+    """Route flat keyword options (``time_limit=300, num_beams=64, thesis_goal=50``) to the config dataclasses.
 
     Raises ``TypeError`` naming an unknown option (nothing is silently ignored).
     """
@@ -266,27 +271,21 @@ def split_options(options: Mapping) -> dict:
         if key in ("camera", "camera_size"):
             extra[key] = value
         elif key in _TASK_OPTIONS:
-            grouped.setdefault(_TASK_OPTIONS[key], {})[key] = value
+            cls, name = _TASK_OPTIONS[key]
+            grouped.setdefault(cls, {})[name] = value
         else:
             known = sorted([*_TASK_OPTIONS, "camera", "camera_size"])
             raise TypeError(f"unknown world option {key!r}; known options: {', '.join(known)}")
-    return {
-        "gait": GaitConfig(**grouped.get(GaitConfig, {})),
-        "events": EventConfig(**grouped.get(EventConfig, {})),
-        "lidar": LidarConfig(**grouped.get(LidarConfig, {})),
-        "reward": ThesisReward(**grouped.get(ThesisReward, {})),
-        "crowd": CrowdConfig(**grouped.get(CrowdConfig, {})),
-        **extra,
-    }
+    return {group: cls(**grouped.get(cls, {})) for group, cls in _OPTION_GROUPS.items()} | extra
 
 
 def load(layout: str | Layout = "simple", seed: int | None = 0, **options) -> composer.Environment:
     """The guide-dog world as a ``dm_env.Environment`` (a composer environment).
 
     ``layout``: a built-in name, a path, map text or a :class:`Layout`. ``seed`` fixes the pedestrians' speeds
-    and phases. ``options`` are fields of :class:`GaitConfig`, :class:`EventConfig`, :class:`LidarConfig` and
-    :class:`ThesisReward` (e.g. ``time_limit=300``, ``num_beams=64``) plus ``camera=True`` for the egocentric
-    camera observation.
+    and phases. ``options`` are fields of :class:`GaitConfig`, :class:`EventConfig`, :class:`LidarConfig`,
+    :class:`CrowdConfig` and :class:`ThesisReward` (its fields prefixed ``thesis_``), e.g. ``time_limit=300``,
+    ``num_beams=64``, ``thesis_goal=50``, plus ``camera=True`` for the egocentric camera observation.
     """
     task = Navigate(resolve_layout(layout), **split_options(options))
     return composer.Environment(task, random_state=seed, legacy_step=False, strip_singleton_obs_buffer_dim=True,

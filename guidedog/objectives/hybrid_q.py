@@ -41,51 +41,31 @@ WAIT keeps costing only one step and nothing ever ends the stall. Evaluating the
 WAIT bootstraps from WAIT again, its value falls towards ``-step_cost / (1 - gamma)`` and the table overrules
 the residual there. With a zero residual it is exactly ``max_a' T[s', a']``.
 
-Why the target uses the *live table* but a *target copy of the residual* (``target_tau``): the table is the
+Why the target uses the *live table* but a *target copy of the residual* (``delay_residual``): the table is the
 tabular learner, and tabular Q-learning bootstraps from the current table (a lagged table would only slow the
 fast credit assignment the hybrid keeps it for); the residual is a function approximator bootstrapping on itself,
-the "deadly triad" case a slowly moving (Polyak-averaged) target copy stabilises, as in DQN. ``target_tau=None``
-bootstraps from the online residual instead.
+the "deadly triad" case a slowly moving (Polyak-averaged) target copy stabilises, as in DQN. The copy is TorchRL's
+target parameters (``target_residual_params``), so TorchRL's ``SoftUpdate(loss, tau=...)`` moves it;
+``delay_residual=False`` bootstraps from the online residual instead.
 """
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
 from guidedog.modules.hybrid_q import HybridQ
+from guidedog.objectives.tabular_q import DUPLICATES, table_step
 
-__all__ = ["HybridQLoss", "TargetUpdater", "table_step"]
+__all__ = ["HybridQLoss", "table_step"]
 
-_DUPLICATES = ("sequential", "mean", "sum")
 _COUPLINGS = ("joint", "decoupled", "advantage")
 _NEXT_ACTIONS = ("table", "hybrid")
-
-
-@torch.no_grad()
-def table_step(table: torch.Tensor, state: torch.Tensor, action: torch.Tensor, delta: torch.Tensor, alpha: float,
-               duplicates: str = "sequential") -> None:
-    """``table[state, action] += alpha * delta`` in place, a pair seen ``k`` times in the batch moving by
-    ``(1 - (1 - alpha)^k) * mean(delta)`` (``"sequential"``), ``alpha * mean(delta)`` (``"mean"``) or
-    ``alpha * sum(delta)`` (``"sum"``): the semantics of :class:`~guidedog.objectives.TabularQLoss`."""
-    index = (state, action)
-    if duplicates == "sum":
-        table.index_put_(index, alpha * delta, accumulate=True)
-        return
-    total = torch.zeros_like(table).index_put_(index, delta, accumulate=True)
-    count = torch.zeros_like(table).index_put_(index, torch.ones_like(delta), accumulate=True)
-    seen = count > 0
-    mean_delta = total[seen] / count[seen]
-    if duplicates == "mean":
-        table[seen] += alpha * mean_delta
-    else:
-        table[seen] += (1.0 - (1.0 - alpha) ** count[seen]) * mean_delta
 
 
 class HybridQLoss(LossModule):
@@ -98,15 +78,17 @@ class HybridQLoss(LossModule):
     ``"td_error_abs_mean"`` and ``"residual_abs_mean"`` (mean ``|f_theta(o)[a]|``: how much the network adds).
     Only ``terminated`` cuts the bootstrap (a time-out still bootstraps).
 
-    ``target_tau``: Polyak rate of the residual's target copy, applied by :meth:`update_target` (call it after each
-    optimiser step; the off-policy loop does through ``target_updater.step()``); 1 is a hard copy every update,
-    ``None`` uses the online residual in the target. ``alpha``, ``gamma`` are plain attributes (schedules assign
-    them between calls). ``loss_function`` is ``"huber"`` (smooth L1) or ``"mse"``. ``residual_weight`` scales
-    ``loss_residual`` (0 leaves the network where it is, e.g. until the table has learnt the maze).
+    ``delay_residual``: bootstrap from a target copy of the residual, TorchRL-style target parameters
+    (``target_residual_params``) that ``torchrl.objectives.SoftUpdate(loss, tau=...)`` moves towards the online
+    residual (call its ``step()`` after each optimiser step; the off-policy loop does through
+    ``target_updater.step()``); ``False`` uses the online residual in the target. ``alpha``, ``gamma`` are plain
+    attributes (schedules assign them between calls). ``loss_function`` is ``"huber"`` (smooth L1) or ``"mse"``.
+    ``residual_weight`` scales ``loss_residual`` (0 leaves the network where it is, e.g. until the table has
+    learnt the maze). The state and observation keys default to the ones ``module`` reads (``set_keys`` renames).
     ``coupling``: ``"joint"`` (both terms fit the hybrid TD error, above), ``"decoupled"`` (the table is plain
     tabular Q-learning, the residual fits what it leaves over) or ``"advantage"`` (that table, the residual fits
-    the sampled advantage; module docstring); only ``"joint"`` reads a target copy, the others make none and
-    ``target_tau`` only has to be valid.
+    the sampled advantage; module docstring); only ``"joint"`` reads a target copy, the others make none
+    (``loss.delay_residual`` is then False).
     ``next_action`` (``"decoupled"`` and ``"advantage"``): the table bootstraps from ``max_a' T[s', a']``
     (``"table"``: plain tabular Q-learning) or from ``T[s', a*]`` with ``a* = argmax_a' (T[s', a'] +
     f_theta(o')[a'])``, the action the hybrid agent takes (``"hybrid"``; module docstring).
@@ -126,8 +108,12 @@ class HybridQLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    # what LossModule.convert_to_functional registers (the residual, its parameters and their target copy)
+    residual: nn.Module
+    residual_params: TensorDictParams
+    target_residual_params: TensorDictParams
 
-    def __init__(self, module: HybridQ, gamma: float = 0.99, alpha: float = 0.1, target_tau: float | None = 0.005,
+    def __init__(self, module: HybridQ, gamma: float = 0.99, alpha: float = 0.1, delay_residual: bool = True,
                  loss_function: str = "huber", duplicates: str = "sequential", coupling: str = "joint",
                  next_action: str = "table"):
         super().__init__()
@@ -140,23 +126,20 @@ class HybridQLoss(LossModule):
                              "set next_action='table' (joint bootstraps from max of the hybrid Q already)")
         self.coupling = coupling
         self.next_action = next_action
-        if duplicates not in _DUPLICATES:
-            raise ValueError(f"duplicates must be one of {_DUPLICATES}, got {duplicates!r}")
+        if duplicates not in DUPLICATES:
+            raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
         if loss_function not in ("huber", "mse"):
             raise ValueError(f"loss_function must be 'huber' or 'mse', got {loss_function!r}")
-        if target_tau is not None and not 0.0 < target_tau <= 1.0:
-            raise ValueError(f"target_tau must be in (0, 1] or None, got {target_tau}")
         self.module = module
+        self.set_keys(state=module.in_keys[0], observation=module.in_keys[1])  # what the module reads, by default
         self.gamma = gamma
         self.alpha = alpha
-        self.target_tau = target_tau
         self.loss_function = loss_function
         self.duplicates = duplicates
         self.residual_weight = 1.0
-        if target_tau is None or coupling != "joint":  # only joint bootstraps through the network
-            self.target_residual = None
-        else:
-            self.target_residual = copy.deepcopy(module.residual).requires_grad_(False)
+        self.delay_residual = bool(delay_residual) and coupling == "joint"  # only joint bootstraps through it
+        if self.delay_residual:
+            self.convert_to_functional(module.residual, "residual", create_target_params=True)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         """No value estimator: the keys are read directly."""
@@ -171,15 +154,12 @@ class HybridQLoss(LossModule):
     def out_keys(self) -> list[NestedKey]:
         return ["loss_residual", "loss_td", "td_error_abs_mean", "residual_abs_mean"]
 
-    @torch.no_grad()
-    def update_target(self) -> None:
-        """``target <- (1 - tau) * target + tau * online`` (no-op without a target copy)."""
-        if self.target_residual is None:
-            return
-        for target, online in zip(self.target_residual.parameters(), self.module.residual.parameters()):
-            target.lerp_(online, self.target_tau)
-        for target, online in zip(self.target_residual.buffers(), self.module.residual.buffers()):
-            target.copy_(online)
+    def _bootstrap_residual(self, td: TensorDictBase) -> torch.Tensor:
+        """The residual term of the bootstrap: the target copy's (``delay_residual``) or the online residual's."""
+        if not self.delay_residual:
+            return self.module.residual_values(td)
+        with self.target_residual_params.to_module(self.module.residual):
+            return self.module.residual_values(td)
 
     @staticmethod
     def _squeeze(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
@@ -215,7 +195,7 @@ class HybridQLoss(LossModule):
         with torch.no_grad():
             next_q = self.module.table_values(nxt)
             if not plain_table:
-                next_q = next_q + self.module.residual_values(nxt, self.target_residual)
+                next_q = next_q + self._bootstrap_residual(nxt)
             if self.next_action == "hybrid":  # the table evaluates the action the agent would take (never joint)
                 chosen = (next_q + self.module.residual_values(nxt)).argmax(-1, keepdim=True)
                 next_value = next_q.gather(-1, chosen).squeeze(-1)
@@ -242,12 +222,3 @@ class HybridQLoss(LossModule):
             batch_size=[],
         )
 
-
-class TargetUpdater:
-    """``step()`` calls ``loss.update_target()``: the off-policy loop's ``target_updater`` for :class:`HybridQLoss`."""
-
-    def __init__(self, loss: HybridQLoss):
-        self.loss = loss
-
-    def step(self) -> None:
-        self.loss.update_target()

@@ -1,0 +1,24 @@
+"""TorchRL transforms for the guide-dog world, one concept per module: the flat observation (observation), the
+grid state (grid), the two reward schemes (rewards) and episode statistics (statistics).
+
+They read only TensorDict keys (no env internals), so they work on any env that provides the keys they name
+("gps", "heading", "geodesic_distance", "lidar", the bool events "collision", "fell", "reached_goal",
+"timed_out", ...), batched (``batch_size=[N]``) or not (``[]``). Everything is vectorised over the batch: no
+Python loop over robots.
+
+Typical stacks::
+
+    TransformedEnv(env, Compose(FlatObservation(), GridDiscretisation.from_layout(layout), ProgressReward(),
+                                EpisodeStatistics()))
+    TransformedEnv(env, Compose(FlatObservation(), GuideDogReward.from_layout(layout), EpisodeStatistics()))
+
+Reward transforms overwrite "reward" by default, so put :class:`EpisodeStatistics` after them for its
+"return" to count the reward the learner sees.
+"""
+
+from guidedog.envs.transforms.grid import GridDiscretisation
+from guidedog.envs.transforms.observation import FlatObservation
+from guidedog.envs.transforms.rewards import GuideDogReward, ProgressReward
+from guidedog.envs.transforms.statistics import EpisodeStatistics
+
+__all__ = ["EpisodeStatistics", "FlatObservation", "GridDiscretisation", "GuideDogReward", "ProgressReward"]
