@@ -2,11 +2,13 @@
 
     python benchmarks/env_throughput.py [--layout dynamic] [--seconds 4] [--sizes 1 4 16 64]
 
-For each num_envs it prints, measured in the same run: macro-steps/s and physics-steps/s of ``make_env``
-(random actions through ``env.step``), the raw limit (the same compiled world and control tables stepped by
+For each num_envs it prints, measured in the same run: macro-steps/s and physics-steps/s of ``make_env`` with
+the flat observation every algorithm reads (``FlatObservation``; random actions through ``env.step``), the raw
+limit (the same compiled world and control tables stepped by
 ``mujoco.batch.Batch.rollout`` with no Python per macro beyond the call), the ratio, the speed-up over the
 gymnasium adapter stepped one env at a time (as a Stable-Baselines3 user would), memory per env, and where
-the time of one batched step goes (physics rollout, forward + LiDAR rays, events/observation maths, TorchRL).
+the time of one batched step goes (physics rollout, forward + LiDAR rays, events/observation maths, TorchRL and
+the flat-observation transform).
 """
 
 from __future__ import annotations
@@ -18,9 +20,10 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from torchrl.envs import TransformedEnv
 
 import guidedog.envs as ge
-from guidedog.envs import make_env
+from guidedog.envs import FlatObservation, Macro, make_env
 
 
 def rss_mb() -> float:
@@ -44,7 +47,7 @@ def bench_raw(sim, seconds: float) -> float:
     n, t_steps = sim.num_envs, sim.steps_per_macro
     controls = np.zeros((8, n, t_steps, sim.model.nu))
     for k in range(8):
-        controls[k][:, :, sim.index.robot_ctrl] = sim.tables[rng.integers(0, 4, size=n)]
+        controls[k][:, :, sim.index.robot_ctrl] = sim.tables[rng.integers(0, len(Macro), size=n)]
     sim.reset()
     state = {"k": 0}
 
@@ -63,7 +66,7 @@ def bench_env(env, seconds: float) -> float:
 
     def step():
         nonlocal td
-        td["action"] = torch.randint(0, 4, (n,), generator=gen)
+        td["action"] = torch.randint(0, len(Macro), (n,), generator=gen)
         _, td = env.step_and_maybe_reset(td)
 
     calls, elapsed = timed(step, seconds)
@@ -72,7 +75,7 @@ def bench_env(env, seconds: float) -> float:
 
 def breakdown(env, seconds: float) -> dict[str, float]:
     """Milliseconds per batched macro-step in each part of ``env.step``, timed inside the same calls."""
-    sim = env.sim
+    sim = env.base_env.sim
     n = sim.num_envs
     td = env.reset()
     sim.timings.clear()
@@ -80,7 +83,7 @@ def breakdown(env, seconds: float) -> dict[str, float]:
     gen = torch.Generator().manual_seed(1)
     calls, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        td["action"] = torch.randint(0, 4, (n,), generator=gen)
+        td["action"] = torch.randint(0, len(Macro), (n,), generator=gen)
         env.step(td)
         calls += 1
     total = time.perf_counter() - t0
@@ -88,7 +91,7 @@ def breakdown(env, seconds: float) -> dict[str, float]:
     out = {k: 1e3 * v / calls for k, v in sim.timings.items()}
     out["events + observation maths"] = 1e3 * sim.timings["step"] / calls - sum(out[k] for k in sim.timings
                                                                                  if k != "step")
-    out["TorchRL overhead"] = 1e3 * (total - sim.timings["step"]) / calls
+    out["TorchRL + FlatObservation"] = 1e3 * (total - sim.timings["step"]) / calls
     out["total"] = 1e3 * total / calls
     out.pop("step")
     return out
@@ -100,7 +103,7 @@ def bench_gym(layout: str, seconds: float) -> float:
     rng = np.random.default_rng(0)
 
     def step():
-        _, _, term, trunc, _ = env.step(int(rng.integers(0, 4)))
+        _, _, term, trunc, _ = env.step(int(rng.integers(0, len(Macro))))
         if term or trunc:
             env.reset()
 
@@ -127,11 +130,11 @@ def main():
     rows = []
     for n in args.sizes:
         before = rss_mb()
-        env = make_env(args.layout, num_envs=n, seed=0)
+        env = TransformedEnv(make_env(args.layout, num_envs=n, seed=0), FlatObservation())
         env.reset()
         mem = (rss_mb() - before) / n
         env_rate = bench_env(env, args.seconds)
-        raw_rate = bench_raw(env.sim, args.seconds)
+        raw_rate = bench_raw(env.base_env.sim, args.seconds)
         rows.append((n, env))
         print(f"{n:>8} {env_rate:>12.0f} {env_rate * steps_per_macro:>11,.0f} {raw_rate:>12.0f} "
               f"{env_rate / raw_rate:>7.0%} {env_rate / gym_rate:>6.2f}x {mem:>7.2f}", flush=True)
@@ -139,10 +142,10 @@ def main():
     for n, env in rows:
         parts = breakdown(env, args.seconds)
         total = parts["total"]
-        shown = ["physics rollout", "forward", "lidar rays", "events + observation maths", "TorchRL overhead"]
+        shown = ["physics rollout", "forward", "lidar rays", "events + observation maths", "TorchRL + FlatObservation"]
         print(f"  num_envs={n:<3} total {total:7.2f} ms: "
               + ", ".join(f"{k} {parts[k]:.2f} ({parts[k] / total:.0%})" for k in shown))
-    print("\ntargets at num_envs >= 16: env/raw >= 80%, env vs one-env gym loop >= 1.6x")
+    print("\ntargets at num_envs >= 16: env/raw >= 90%, env vs one-env gym loop >= 1.6x")
 
 
 if __name__ == "__main__":

@@ -17,11 +17,13 @@ import time
 
 import numpy as np
 import torch
+from torchrl.envs.utils import RandomPolicy
 
 from guidedog.algorithms import get_algorithm
-from guidedog.training.off_policy import train_off_policy
-from guidedog.training.on_policy import train_on_policy
-from guidedog.training.run import Run
+from guidedog.collectors import make_collector
+from guidedog.envs import resolve_layout
+from guidedog.training import Hook, make_trainer
+from guidedog.training.envs import build_env
 
 
 def rss_mb() -> float:
@@ -36,35 +38,42 @@ def config(name: str, layout: str, num_envs: int, frames: int, run_dir: str):
     return cfg
 
 
-def train_rate(name: str, layout: str, num_envs: int, frames: int, hook=None) -> float:
+class Clock(Hook):
+    """The loop's wall time (first batch to last update) and, with ``sample``, a call after every update."""
+
+    name = "bench_clock"
+
+    def __init__(self, sample=None):
+        self.sample, self.t0, self.t1 = sample, 0.0, 0.0
+
+    def on_start(self, trainer) -> None:
+        self.t0 = time.time()
+
+    def on_update(self, trainer) -> None:
+        self.t1 = time.time()
+        if self.sample is not None:
+            self.sample(trainer)
+
+
+def train_rate(name: str, layout: str, num_envs: int, frames: int, sample=None) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         algo = get_algorithm(name)
-        run = Run(config(name, layout, num_envs, frames, tmp), algo)
-        parts = algo.build(run.cfg, run.env)
-        if hook is not None:
-            original = run.after_update
-
-            def after_update(*args, **kwargs):
-                hook(run)
-                return original(*args, **kwargs)
-
-            run.after_update = after_update
-        t0 = time.time()
-        (train_off_policy if algo.family == "off_policy" else train_on_policy)(run, parts)
-        elapsed = time.time() - t0 - run.eval_seconds
-        return run.frames / elapsed
+        clock = Clock(sample)
+        trainer, folder = make_trainer(config(name, layout, num_envs, frames, f"{tmp}/run"), algo, [clock])
+        try:
+            trainer.fit()
+        finally:
+            folder.unlock()
+        elapsed = clock.t1 - clock.t0 - trainer.hook_named("evaluation").seconds
+        return trainer.frames / elapsed
 
 
 def env_only_rate(layout: str, num_envs: int, frames: int) -> float:
-    from torchrl.envs.utils import RandomPolicy
-
-    from guidedog.collectors import make_collector
-
+    algo = get_algorithm("ppo")
     with tempfile.TemporaryDirectory() as tmp:
-        algo = get_algorithm("ppo")
-        run = Run(config("ppo", layout, num_envs, frames, tmp), algo)
-        collector = make_collector(run.env, RandomPolicy(run.env.action_spec), frames_per_batch=2048,
-                                   total_frames=frames)
+        cfg = config("ppo", layout, num_envs, frames, tmp)
+        env = build_env(cfg, algo, resolve_layout(layout), num_envs, cfg.seed, curriculum=False, training=True)
+        collector = make_collector(env, RandomPolicy(env.action_spec), frames_per_batch=2048, total_frames=frames)
         t0, n = time.time(), 0
         for batch in collector:
             n += batch.numel()
@@ -73,13 +82,11 @@ def env_only_rate(layout: str, num_envs: int, frames: int) -> float:
 
 
 def sb3_rate(layout: str, num_envs: int, frames: int) -> float | None:
-    try:
+    try:  # optional (pip install -e .[bench]): imported only here, so the rest runs without it
         from stable_baselines3 import PPO
         from stable_baselines3.common.env_util import make_vec_env
     except ImportError:
         return None
-    import guidedog.envs  # noqa: F401 - registers the gymnasium ids
-
     cfg = get_algorithm("ppo").default_config()
     vec = make_vec_env(f"GuideDog/{layout.capitalize()}-v0", n_envs=num_envs, seed=0)
     arch = [*cfg.shared, *cfg.actor_hidden]  # SB3 has no shared trunk: same depth and widths per head
@@ -115,11 +122,11 @@ def main():
     else:
         print(f"{'Stable-Baselines3 PPO, same sizes, DummyVecEnv of gym envs':<58} {sb3:8.0f} frames/s")
         print(f"guidedog PPO / SB3 PPO: {rates['ppo'] / sb3:.2f}x")
-    print(f"targets: PPO >= 70% of env only ({rates['ppo'] / env_rate:.0%}); PPO >= 2x SB3 PPO"
+    print(f"targets: PPO >= 85% of env only ({rates['ppo'] / env_rate:.0%}); PPO >= 2x SB3 PPO"
           + ("" if sb3 is None else f" ({rates['ppo'] / sb3:.2f}x)"))
     if args.soak:
         samples = []
-        train_rate("ppo", args.layout, n, args.soak, hook=lambda run: samples.append((run.frames, rss_mb())))
+        train_rate("ppo", args.layout, n, args.soak, sample=lambda trainer: samples.append((trainer.frames, rss_mb())))
         mem = np.array(samples)
         half = len(mem) // 2
         print(f"memory over a {args.soak}-frame PPO run: {mem[0, 1]:.0f} MB after the first batch, "
