@@ -181,7 +181,7 @@ def _trajectory(seed, actions):
 
 
 def test_same_seed_same_trajectory():
-    actions = np.random.default_rng(0).integers(0, 4, size=15)
+    actions = np.random.default_rng(0).integers(0, len(Macro), size=15)
     a, b = _trajectory(1, actions), _trajectory(1, actions)
     assert np.array_equal(a, b)
     c = _trajectory(2, actions)
