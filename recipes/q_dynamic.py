@@ -1,17 +1,70 @@
-"""Tabular Q-learning (the thesis's eq. 1) on the grid state, in the `dynamic` maze.
+"""Tabular Q-learning (the thesis's eq. 1) in the `dynamic` maze, composed from the library's parts: a Q-table on
+the grid state (cell x heading bin), epsilon-greedy exploration, the TD update online and on replayed batches.
 
-    python recipes/q_dynamic.py [key=value ...]      # --help lists every key
+    python recipes/q_dynamic.py [key=value ...]                   # --help lists every key; layout=simple too
 """
 
+import functools
 import sys
 
-from guidedog.algorithms.q import QConfig
-from guidedog.training import train_from_cli
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.modules import EGreedyModule, QValueModule
 
-defaults = QConfig(
-    algorithm="q",
-    layout="dynamic",
-)
+from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.parts import OffPolicyParts
+from guidedog.algorithms.q import QConfig
+from guidedog.envs import make_env, resolve_layout
+from guidedog.envs.transforms import EpisodeStatistics, FlatObservation, GridDiscretisation
+from guidedog.errors import one_line_errors
+from guidedog.modules import QTable
+from guidedog.objectives import TabularQLoss
+from guidedog.training import assemble, config_from_cli, open_folder
+from guidedog.training.envs import uses_curriculum, world_options
+
+
+def world(cfg, layout, num_envs, seed, curriculum, training=False):
+    """Named keys from the world; as transforms: the grid state the table is indexed by ("state", from gps and
+    heading), the reward and per-episode totals (and the flat observation, unused by the table)."""
+    env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
+    grid = GridDiscretisation.from_layout(layout, heading_bins=cfg.heading_bins, subdivisions=cfg.grid_subdivisions)
+    reward = reward_transform(cfg, layout)  # progress shaping (default) or the thesis's scheme
+    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), grid, reward, EpisodeStatistics()))
+
+
+def main(argv):
+    cfg = config_from_cli(QConfig(algorithm="q", layout="dynamic"), argv)  # resume= reads the saved config
+    with one_line_errors():
+        layout = resolve_layout(cfg.layout)
+        folder = open_folder(cfg)  # runs/<algorithm>_<layout>_s<seed>, locked until the run ends
+        torch.manual_seed(cfg.seed)
+        env = world(cfg, layout, cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
+
+        # the table (states from the grid transform's spec x macros), greedy argmax and epsilon-greedy
+        table = QTable(int(env.observation_spec["state"].space.n), int(env.action_spec.n), init=cfg.init)
+        greedy = TensorDictSequential(table, QValueModule(spec=env.action_spec_unbatched))
+        explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
+                                annealing_num_steps=max(cfg.eps_frames, 1))
+
+        # the TD update Q += alpha (r + gamma max Q' - Q), with the step size annealed over alpha_frames
+        loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha)
+
+        def schedules(frames):
+            loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)
+            return {"epsilon": float(explore.eps), "lr": loss.alpha}
+
+        # one batch per macro-step of all robots: updated online, then on replay_size-buffer minibatches
+        parts = OffPolicyParts(
+            policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
+            modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
+            replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
+            online_update=True, replay_keys=list(loss.in_keys), schedules=schedules)
+
+        # the library's trainer: collector, curriculum, records, progress, evaluation, checkpoints, logger, summary
+        with folder:
+            return assemble(cfg, "off_policy", folder, layout, functools.partial(world, cfg, layout), env, parts).fit()
+
 
 if __name__ == "__main__":
-    train_from_cli(defaults, sys.argv[1:])
+    main(sys.argv[1:])

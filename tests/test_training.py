@@ -6,11 +6,14 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from guidedog.algorithms import Algorithm, available, get_algorithm, register
+from guidedog.algorithms.registry import _REGISTRY
 from guidedog.config import ConfigError, apply_overrides, help_text, parse_cli
-from guidedog.training import train, train_from_cli
+from guidedog.training import Hook, train, train_from_cli
 from guidedog.training.checkpoint import CheckpointError, load_checkpoint
+from guidedog.training.run_folder import RunFolder, RunFolderError
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 TINY = ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "media=false"]
@@ -31,20 +34,28 @@ def rows(path):
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("name", ["q_simple", "q_dynamic", "dqn_simple", "dqn_dynamic", "ppo_simple",
-                                  "ppo_dynamic"])
-def test_recipe_runs_end_to_end(name, tmp_path):
+PER_ALGO["hybrid_q"] = PER_ALGO["q"]
+
+
+@pytest.mark.parametrize("name", ["q_dynamic", "dqn_dynamic", "ppo_dynamic", "hybrid_q_dynamic"])
+def test_recipe_composes_the_same_run_as_train(name, tmp_path):
+    """Each recipe spells out the composition (world, transforms, modules, loss, trainer): it must be the run
+    the registered algorithm trains, bit for bit, or the two have drifted apart."""
     recipe = load_recipe(name)
-    algo = recipe.defaults.algorithm
-    summary = train_from_cli(recipe.defaults, [*TINY, *PER_ALGO[algo], f"run_dir={tmp_path}"])
-    assert summary["frames"] >= int(PER_ALGO[algo][0].split("=")[1])
+    algo = name.removesuffix("_dynamic")
+    args = [*TINY, *PER_ALGO[algo], "curriculum_start=0.9", "curriculum_end=0.5", "curriculum_frames=100"]
+    trainer = recipe.main([*args, f"run_dir={tmp_path / 'recipe'}"])
+    summary = train_from_cli(get_algorithm(algo).default_config(layout="dynamic"),
+                             [*args, f"run_dir={tmp_path / 'train'}"])
+    assert trainer.frames == summary["frames"] >= int(PER_ALGO[algo][0].split("=")[1])
     for item in ("config.json", "episodes.csv", "evaluations.csv", "summary.json", "checkpoints/last.pt",
                  "checkpoints/best.pt", "plots/reward.png"):
-        assert (tmp_path / item).exists(), item
-    assert json.loads((tmp_path / "config.json").read_text())["layout"] == recipe.defaults.layout
-    episodes = rows(tmp_path / "episodes.csv")
-    assert episodes and episodes[0]["algorithm"] == algo
-    assert 0.0 <= summary["final_greedy_eval"]["success_rate"] <= 1.0
+        assert (tmp_path / "recipe" / item).exists(), item
+    saved = json.loads((tmp_path / "recipe" / "config.json").read_text())
+    assert saved["layout"] == "dynamic" and saved["algorithm"] == algo
+    recipe_rows, train_rows = rows(tmp_path / "recipe" / "episodes.csv"), rows(tmp_path / "train" / "episodes.csv")
+    assert recipe_rows and recipe_rows == train_rows
+    assert float(recipe_rows[0]["start_distance"]) != float(recipe_rows[-1]["start_distance"])  # curriculum on
 
 
 def test_run_writes_media(tmp_path):
@@ -60,21 +71,99 @@ def test_run_writes_media(tmp_path):
     assert summary["greedy_episode"]["steps"] <= 15
 
 
-def test_resume_continues_frames_and_records(tmp_path):
-    args = [*TINY, *PER_ALGO["dqn"], f"run_dir={tmp_path}"]
-    recipe = load_recipe("dqn_simple")
-    first = train_from_cli(recipe.defaults, args)
-    n_rows = len(rows(tmp_path / "episodes.csv"))
-    with pytest.raises(SystemExit, match="resume="):
-        train_from_cli(recipe.defaults, args)  # never overwrites a finished run
-    second = train_from_cli(recipe.defaults, [*TINY, *PER_ALGO["dqn"][1:], "total_frames=512",
-                                              f"resume={tmp_path}"])
-    assert first["frames"] == 256 and second["frames"] == 512
-    records = rows(tmp_path / "episodes.csv")
-    assert len(records) > n_rows
-    numbers = [int(r["episode"]) for r in records]
-    assert numbers == sorted(numbers) and len(set(numbers)) == len(numbers)
-    assert int(records[-1]["frames"]) > 256
+class CrashAfter(Hook):
+    """Raises in the batch after the first checkpoint, once its records are written: a crash that leaves
+    episodes.csv rows the checkpoint never saw."""
+
+    name = "crash"
+
+    def __init__(self):
+        self.armed = False
+
+    def on_update(self, trainer):
+        if self.armed:
+            raise KeyboardInterrupt("simulated crash")
+        self.armed = "evaluation" in trainer.state
+
+
+def test_resume_continues_the_saved_run_and_cuts_records_back(tmp_path):
+    run_dir = tmp_path / "run"
+    args = dict(layout="simple", num_envs=4, time_limit=10, train_time_limit=4, eval_episodes=1, progress=False,
+                media=False, total_frames=512, frames_per_batch=32, learning_starts=64, batch_size=32,
+                replay_size=1000, eval_every=64, lr=1e-3, run_dir=str(run_dir))
+    with pytest.raises(KeyboardInterrupt):
+        train("dqn", hooks=[CrashAfter()], **args)
+    state = load_checkpoint(run_dir)
+    crashed = rows(run_dir / "episodes.csv")
+    assert int(crashed[-1]["episode"]) > state["counters"]["episodes"]  # rows the checkpoint never saw
+    # another process cannot train in a locked folder; the crashed process released it
+    with pytest.raises(RunFolderError, match="already holds a run"):
+        train("dqn", **args)
+    with pytest.raises(ConfigError, match="lr=0.0005 differs from the saved run's 0.001"):
+        train("dqn", resume=str(run_dir), lr=5e-4, progress=False)
+
+    seen = {}
+
+    class Inspect(Hook):
+        def on_start(self, trainer):
+            seen["frames"] = trainer.frames
+            seen["weights"] = {k: v.clone() for k, v in trainer.modules["loss"].state_dict().items()}
+            seen["adam_steps"] = [s["step"].item() for s in trainer.optimizers["optimizer"].state.values()]
+            seen["num_envs"] = trainer.env.batch_size[0]
+
+    # only budget keys on the command line: everything else comes from the saved config.json
+    summary = train("dqn", resume=str(run_dir), total_frames=640, progress=False, hooks=[Inspect()])
+    assert seen["frames"] == state["counters"]["frames"] and seen["num_envs"] == 4
+    for k, v in state["modules"]["loss"].items():
+        assert torch.equal(seen["weights"][k], v), k
+    assert seen["adam_steps"] and seen["adam_steps"] == [s["step"].item() for s in
+                                                          state["optimizers"]["optimizer"]["state"].values()]
+    assert summary["frames"] == 640
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["total_frames"] == 512 and saved["lr"] == 1e-3  # config.json is never rewritten
+    records = rows(run_dir / "episodes.csv")
+    assert [int(r["episode"]) for r in records] == list(range(1, len(records) + 1))
+    frames = [int(r["frames"]) for r in records]
+    assert frames == sorted(frames) and frames[-1] > state["counters"]["frames"]
+    aside = rows(run_dir / "episodes.after_checkpoint.csv")
+    assert [r["episode"] for r in aside] == [r["episode"] for r in crashed[state["counters"]["episodes"]:]]
+    evaluations = [int(r["frames"]) for r in rows(run_dir / "evaluations.csv")]
+    assert evaluations == sorted(set(evaluations))
+
+
+def test_a_locked_run_folder_refuses_a_second_trainer(tmp_path):
+    first = RunFolder(tmp_path)
+    first.lock()
+    with pytest.raises(RunFolderError, match=r"locked: another process \(pid \d+\) is training in it"):
+        RunFolder(tmp_path).lock()
+    first.unlock()
+    RunFolder(tmp_path).lock()  # free again
+
+
+class StopAtSuccess(Hook):
+    """A user's hook: a custom metric and early stopping, no library edits."""
+
+    name = "stop_at"
+
+    def __init__(self, episodes):
+        self.episodes, self.calls = episodes, 0
+
+    def on_update(self, trainer):
+        self.calls += 1
+        trainer.metrics["custom/batches"] = self.calls
+        if trainer.episodes >= self.episodes:
+            trainer.stop(f"{trainer.episodes} episodes")
+
+
+def test_a_user_hook_adds_a_metric_and_stops_training(tmp_path):
+    hook = StopAtSuccess(episodes=6)
+    summary = train("q", layout="simple", total_frames=10_000, num_envs=4, time_limit=8, eval_episodes=1,
+                    progress=False, media=False, run_dir=str(tmp_path), hooks=[hook])
+    assert summary["stop_reason"].endswith("episodes") and 6 <= summary["episodes"] < 10
+    assert summary["frames"] == hook.calls * 4 < 10_000
+    logged = (tmp_path / "metrics" / "scalars" / "custom" / "batches.csv").read_text().splitlines()
+    assert len(logged) == hook.calls
+    assert "stop_at" in load_checkpoint(tmp_path)["hooks"]
 
 
 def test_config_overrides_and_errors():
@@ -94,7 +183,16 @@ def test_config_overrides_and_errors():
         parse_cli(cfg, ["nope=1"])
 
 
-def test_registry_and_plugins():
+@pytest.fixture
+def registry_snapshot():
+    """Plug-ins a test registers leave the global registry when it ends."""
+    before = dict(_REGISTRY)
+    yield
+    _REGISTRY.clear()
+    _REGISTRY.update(before)
+
+
+def test_registry_and_plugins(registry_snapshot, tmp_path):
     assert {"q", "dqn", "ppo"} <= set(available())
     with pytest.raises(KeyError, match="unknown algorithm 'dqm'; did you mean dqn"):
         get_algorithm("dqm")
@@ -106,6 +204,9 @@ def test_registry_and_plugins():
         register(Algorithm("dqn_plugin_test", dqn.config_cls, dqn.build, dqn.transforms, "off_policy"))
     with pytest.raises(ValueError, match="family"):
         Algorithm("x", dqn.config_cls, dqn.build, dqn.transforms, "evolutionary")
+    assert train(plugin, layout="simple", total_frames=64, frames_per_batch=32, learning_starts=32, batch_size=16,
+                 num_envs=4, time_limit=8, eval_episodes=1, progress=False, media=False,
+                 run_dir=str(tmp_path))["algorithm"] == "dqn_plugin_test"
 
 
 def test_corrupt_and_mismatched_checkpoints(tmp_path):

@@ -51,15 +51,20 @@ def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, head
     if grid_state:
         transforms.append(GridDiscretisation.from_layout(layout, heading_bins=heading_bins,
                                                          subdivisions=grid_subdivisions))
-    if cfg.reward == "progress":
-        transforms.append(ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost,
-                                         collision=cfg.collision_reward, fall=cfg.fall_reward, goal=cfg.goal_reward))
-    elif cfg.reward == "thesis":
-        transforms.append(GuideDogReward.from_layout(layout))
-    else:
-        raise ValueError(f"reward must be 'progress' or 'thesis', got {cfg.reward!r}")
+    transforms.append(reward_transform(cfg, layout))
     transforms.append(EpisodeStatistics())
     return transforms
+
+
+def reward_transform(cfg: NavigationConfig, layout):
+    """The reward scheme ``cfg.reward`` names, as a transform: the progress shaping with its weights, or the
+    thesis's scheme scaled to ``layout``."""
+    if cfg.reward == "progress":
+        return ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost, collision=cfg.collision_reward,
+                              fall=cfg.fall_reward, goal=cfg.goal_reward)
+    if cfg.reward == "thesis":
+        return GuideDogReward.from_layout(layout)
+    raise ValueError(f"reward must be 'progress' or 'thesis', got {cfg.reward!r}")
 
 
 def curriculum_probability(cfg: NavigationConfig, frames: int) -> float:

@@ -11,8 +11,18 @@ from guidedog.algorithms import get_algorithm
 from guidedog.config import help_text, parse_overrides
 from guidedog.errors import one_line_errors
 from guidedog.training.hooks import Hook
-from guidedog.training.run import make_trainer, resolve_config, run_config, train
+from guidedog.training.run import assemble, make_trainer, open_folder, resolve_config, run_config, train
 from guidedog.training.trainer import Trainer
+
+
+def config_from_cli(defaults, argv: list[str]):
+    """A recipe's config: ``defaults`` with the command line's ``key=value`` overrides, or for ``resume=FOLDER``
+    the saved run's config (only budget keys may change); ``--help`` lists the keys; errors are one line."""
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(help_text(defaults))
+        raise SystemExit(0)
+    with one_line_errors():
+        return resolve_config(get_algorithm(defaults.algorithm), defaults, parse_overrides(argv))
 
 
 def train_from_cli(defaults, argv: list[str], hooks=()) -> dict:
@@ -25,4 +35,5 @@ def train_from_cli(defaults, argv: list[str], hooks=()) -> dict:
         return run_config(get_algorithm(defaults.algorithm), defaults, parse_overrides(argv), hooks)
 
 
-__all__ = ["Hook", "Trainer", "make_trainer", "resolve_config", "run_config", "train", "train_from_cli"]
+__all__ = ["Hook", "Trainer", "assemble", "config_from_cli", "make_trainer", "open_folder", "resolve_config",
+           "run_config", "train", "train_from_cli"]

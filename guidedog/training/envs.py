@@ -11,17 +11,22 @@ EVAL_SEED_OFFSET = 10_000  # evaluation pedestrians never share streams with tra
 CURRICULUM_CELLS = {"route": "route", "free": "band"}  # "band" with the default band: every reachable free cell
 
 
-def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
-              training: bool = False) -> TransformedEnv:
-    """The batched env with the algorithm's transforms; ``curriculum`` enables curriculum starts (training only,
-    starting at the schedule's frame-0 probability) and ``training`` applies ``train_time_limit`` (evaluation
-    episodes always get the full ``time_limit``)."""
+def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
+    """``make_env`` options of a run's env: curriculum starts (training only, at the schedule's frame-0
+    probability, on the cells ``curriculum_cells`` names) and ``train_time_limit`` for training episodes
+    (evaluation episodes always get the full ``time_limit``)."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
     reset = ({"mode": CURRICULUM_CELLS[cfg.curriculum_cells], "probability": curriculum_probability(cfg, 0)}
              if curriculum else None)
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
-    base = make_env(layout, num_envs=num_envs, seed=seed, time_limit=time_limit, reset=reset)
+    return {"time_limit": time_limit, "reset": reset}
+
+
+def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
+              training: bool = False) -> TransformedEnv:
+    """The batched env with the algorithm's transforms (see :func:`world_options`)."""
+    base = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     return TransformedEnv(base, Compose(*algorithm.transforms(cfg, layout)))
 
 

@@ -71,39 +71,46 @@ def resolve_config(algorithm: Algorithm, base, overrides: dict):
     return dataclasses.replace(saved, **budget, resume=str(path), run_dir=str(path))
 
 
+def open_folder(cfg) -> RunFolder:
+    """The run's folder, locked: the saved one for ``cfg.resume``, else a new one (``config.json`` written)."""
+    return RunFolder.open(cfg.resume) if cfg.resume else RunFolder.create(cfg.run_dir or default_run_dir(cfg), cfg)
+
+
 def make_trainer(cfg, algorithm: Algorithm | None = None, hooks: Sequence[Hook] = ()) -> tuple[Trainer, RunFolder]:
     """The trainer of a run (resumed from its checkpoint when ``cfg.resume``) and its locked folder."""
     algorithm = algorithm or get_algorithm(cfg.algorithm)
     layout = resolve_layout(cfg.layout)
-    folder = RunFolder.open(cfg.resume) if cfg.resume else RunFolder.create(cfg.run_dir or default_run_dir(cfg), cfg)
+    folder = open_folder(cfg)
     try:
-        return _assemble(cfg, algorithm, layout, folder, hooks), folder
+        torch.manual_seed(cfg.seed)
+        world = functools.partial(build_env, cfg, algorithm, layout)
+        env = world(cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
+        parts = algorithm.build(cfg, env)
+        return assemble(cfg, algorithm.family, folder, layout, world, env, parts, hooks), folder
     except BaseException:
         folder.unlock()
         raise
 
 
-def _assemble(cfg, algorithm: Algorithm, layout, folder: RunFolder, user_hooks: Sequence[Hook]) -> Trainer:
-    torch.manual_seed(cfg.seed)
-    curriculum = uses_curriculum(cfg)
-    make_train_env = functools.partial(build_env, cfg, algorithm, layout, cfg.num_envs, cfg.seed, curriculum,
-                                       training=True)
-    env = make_train_env()
-    eval_env = build_env(cfg, algorithm, layout, min(cfg.eval_episodes, 16), cfg.seed + EVAL_SEED_OFFSET,
-                         curriculum=False)
-    parts = algorithm.build(cfg, env)
+def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
+             user_hooks: Sequence[Hook] = ()) -> Trainer:
+    """The library's trainer for an algorithm's ``parts`` (of ``family``) trained on ``env``, with the standard
+    hooks (curriculum, records, progress, evaluation, ``user_hooks``, checkpoint, logger, summary); restored from
+    the folder's checkpoint when ``cfg.resume``. ``world(num_envs, seed, curriculum, training=False)`` builds the
+    env with its transforms: the evaluation and media envs, and (picklable) the workers' envs when
+    ``cfg.num_workers > 1``."""
     if parts.frames_per_batch % cfg.num_envs:
         raise ConfigError(f"frames_per_batch ({parts.frames_per_batch}) must be a multiple of num_envs "
                           f"({cfg.num_envs})")
+    eval_env = world(min(cfg.eval_episodes, 16), cfg.seed + EVAL_SEED_OFFSET, False)
     policy, hooks = parts.policy, []
-    if curriculum:
+    if uses_curriculum(cfg):
         reset_probability = ResetProbability(curriculum_probability(cfg, 0))
         policy = TensorDictSequential(reset_probability, parts.policy)
         hooks.append(CurriculumHook(reset_probability, functools.partial(curriculum_probability, cfg)))
     route_length = layout.shortest_path_length()
     info = {"algorithm": cfg.algorithm, "layout": layout.name, "seed": cfg.seed}
-    media_env = (functools.partial(build_env, cfg, algorithm, layout, 1, cfg.seed + EVAL_SEED_OFFSET, False)
-                 if cfg.media else None)
+    media_env = functools.partial(world, 1, cfg.seed + EVAL_SEED_OFFSET, False) if cfg.media else None
     hooks += [
         RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length),
         ProgressHook(f"{cfg.algorithm} {layout.name}", enabled=cfg.progress),
@@ -115,13 +122,14 @@ def _assemble(cfg, algorithm: Algorithm, layout, folder: RunFolder, user_hooks: 
         SummaryHook(folder.path, info, layout, parts.greedy, cfg.time_limit, media_env),
     ]
     optimizer = getattr(parts, "optimizer", None)
-    trainer = Trainer(make_train_env if cfg.num_workers > 1 else env, policy, make_updater(algorithm.family, parts),
+    if cfg.num_workers > 1:  # each worker process builds its own copy; this one only gave the specs
+        env.close()
+        env = functools.partial(world, cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
+    trainer = Trainer(env, policy, make_updater(family, parts),
                       total_frames=cfg.total_frames, max_episodes=cfg.max_episodes, hooks=hooks,
                       modules=parts.modules, optimizers={"optimizer": optimizer} if optimizer is not None else {},
                       meta={"algorithm": cfg.algorithm, "layout": layout.name}, run_dir=folder.path,
                       num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None, seed=cfg.seed)
-    if cfg.num_workers > 1:
-        env.close()
     if cfg.resume:
         _restore(trainer, folder)
     return trainer

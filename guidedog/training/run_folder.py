@@ -91,6 +91,13 @@ class RunFolder:
             self._lock_file.close()
             self._lock_file = None
 
+    def __enter__(self) -> RunFolder:
+        self.lock()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.unlock()
+
     # ------------------------------------------------------------------ resume
     def cut_back(self, episodes: int, frames: int) -> dict[str, int]:
         """Move rows written after a checkpoint (episode > ``episodes`` in episodes.csv, frames > ``frames`` in
