@@ -279,3 +279,17 @@ def test_curriculum_cells_choose_where_curriculum_starts_lie(cells):
     cfg.curriculum_cells = "anywhere"
     with pytest.raises(ValueError, match="curriculum_cells"):
         build_env(cfg, algo, layout, 1, 0, curriculum=True)
+
+
+def test_the_curriculum_reaches_collector_worker_processes(tmp_path):
+    """Annealed from 1 to 0 under a MultiSyncCollector with 2 workers: early episodes start anywhere, late ones
+    only at the fixed start, so the probability reached the env copies inside the worker processes."""
+    summary = train("q", layout="simple", num_envs=2, num_workers=2, total_frames=256, time_limit=8,
+                    train_time_limit=2, curriculum_start=1.0, curriculum_end=0.0, curriculum_frames=64,
+                    curriculum_cells="free", eval_episodes=1, progress=False, media=False, run_dir=str(tmp_path))
+    records = rows(tmp_path / "episodes.csv")
+    assert summary["frames"] == 256 and len(records) == 128
+    fixed = float(records[-1]["start_distance"])
+    early = {float(r["start_distance"]) for r in records if int(r["frames"]) <= 16}
+    late = {float(r["start_distance"]) for r in records if int(r["frames"]) > 96}
+    assert len(early) > 3 and late == {fixed}

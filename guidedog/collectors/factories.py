@@ -12,11 +12,13 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from tensordict import TensorDictBase
+from torch import nn
 from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import Sampler
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 __all__ = ["make_collector", "make_replay_buffer"]
 
@@ -105,6 +107,10 @@ def make_collector(
                 "not an env instance"
             )
         common.setdefault("cat_results", "stack")
+        # workers keep their own copy of the weights and see new ones only at update_policy_weights_() (TorchRL
+        # 0.16's default): never a mix of two versions mid-batch, and the same behaviour after the upgrade
+        if isinstance(policy, nn.Module):
+            common.setdefault("weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(atomic=True)})
         collector = MultiSyncCollector(env_fns, policy, **common)
     if seed is not None:
         collector.set_seed(int(seed))
