@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from guidedog.analysis.study import StudyConfig, run_study
-from guidedog.config import load_config, option, parse_cli
+from guidedog.config import option, parse_cli
 
 
 @dataclass
@@ -38,28 +38,17 @@ class LearningConfig:
 
 
 def final_evaluation(run_dir: Path, episodes: int) -> dict:
-    """Greedy success etc. of the run's best checkpoint over ``episodes`` fixed-start episodes (cached)."""
+    """Greedy success etc. of the run's best checkpoint over ``episodes`` fixed-start episodes (cached): the same
+    evaluation as ``guidedog eval RUN checkpoint=best`` (seed + 20000, streams training never used)."""
     cache = run_dir / f"final_eval_{episodes}.json"
     if cache.exists():
         return json.loads(cache.read_text())
     import torch
 
-    from guidedog.algorithms import get_algorithm
-    from guidedog.envs import resolve_layout
-    from guidedog.training.checkpoint import load_checkpoint
-    from guidedog.training.evaluation import evaluate
-    from guidedog.training.run import EVAL_SEED_OFFSET, build_env
+    from guidedog.training.evaluation import evaluate_run
 
     torch.set_num_threads(1)
-    saved = json.loads((run_dir / "config.json").read_text())
-    algo = get_algorithm(saved["algorithm"])
-    cfg = load_config(algo.config_cls, run_dir / "config.json")
-    layout = resolve_layout(cfg.layout)
-    env = build_env(cfg, algo, layout, min(episodes, 25), cfg.seed + 2 * EVAL_SEED_OFFSET, curriculum=False)
-    parts = algo.build(cfg, env)
-    load_checkpoint(run_dir / "checkpoints" / "best.pt", modules=parts.modules, optimizers={},
-                    expect={"algorithm": cfg.algorithm, "layout": layout.name})
-    result = evaluate(env, parts.greedy, episodes, layout.shortest_path_length())
+    result = evaluate_run(run_dir, checkpoint="best", episodes=episodes)
     cache.write_text(json.dumps(result, indent=2))
     return result
 
@@ -103,7 +92,7 @@ def main(argv: list[str]) -> None:
                 lines.append(
                     f"| {algorithm} | {layout} | {seed} | {ev['success_rate']:.0%} | "
                     f"{fmt(ev['median_steps_to_goal'])} | {ev['spl']:.2f} | {ev['collisions']:.2f} | "
-                    f"{ev['falls']:.2f} | {fmt(f90)} | {fmt(w90)} | {row['frames']} | {row['wall']:.0f} |")
+                    f"{ev['fell']:.2f} | {fmt(f90)} | {fmt(w90)} | {row['frames']} | {row['wall']:.0f} |")
     lines += ["", "| algorithm | layout | seeds | success (mean, min-max) | SPL | collisions/ep | frames to 90% |",
               "|---|---|---|---|---|---|---|"]
     for (algorithm, layout), rows in groups.items():

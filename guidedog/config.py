@@ -1,6 +1,6 @@
 """Typed run configs overridden from the command line as ``key=value`` (hydra-style), with clear errors.
 
-A config is a dataclass; every field can be overridden (``python recipes/dqn_simple.py total_frames=5000
+A config is a dataclass; every field can be overridden (``python recipes/dqn_dynamic.py total_frames=5000
 logger=tensorboard hidden=[256,256]``), ``--help`` lists the fields with their types, defaults and help texts,
 an unknown key or a value of the wrong type is a :class:`ConfigError` naming it, and the resolved config is
 saved into the run folder as JSON (and can be loaded back with :func:`load_config`).

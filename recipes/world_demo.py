@@ -43,7 +43,7 @@ ax.figure.savefig(run / "trajectory.png", dpi=120, bbox_inches="tight")
 summary = {
     "layout": env.task.layout.name, "seed": args.seed, "macro_steps": len(path) - 1,
     "sim_seconds": round((len(path) - 1) * env.task.world.gait.macro_duration, 1), "collisions": collisions,
-    **{k: bool(ts.observation[k][0]) for k in ("reached_goal", "fell", "timeout")},
+    **{k: bool(ts.observation[k][0]) for k in ("reached_goal", "fell", "timed_out")},
     "wall_seconds": round(time.time() - t0, 2),
 }
 (run / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -136,8 +136,7 @@ def test_q_network_from_env(env):
 
 def test_actor_critic_from_env(env):
     ac = make_actor_critic(env)
-    n = count_parameters(ac)
-    assert n == 278_789 and abs(n - 274_437) / 274_437 < 0.1
+    assert count_parameters(ac) == 278_789  # the thesis's layer sizes on the default 50-dim observation
     assert count_parameters(make_actor_critic(33)) == 274_437
     td = ac(env.reset())
     assert td["state_value"].shape == (*env.batch_size, 1)

@@ -22,7 +22,8 @@ class NavigationConfig(RunConfig):
     observation_keys: tuple[str, ...] = option(DEFAULT_OBSERVATION_KEYS, "env keys packed, in order and scaled, "
                                                "into the flat observation the networks read (drop gps for a "
                                                "map-free agent)")
-    reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)")
+    reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)",
+                         choices=("progress", "thesis"))
     progress_scale: float = option(1.0, "progress reward per metre of geodesic distance gained")
     step_cost: float = option(0.01, "progress scheme: cost per macro-step")
     collision_reward: float = option(-1.0, "progress scheme: reward on a collision")
@@ -32,7 +33,8 @@ class NavigationConfig(RunConfig):
     curriculum_end: float = option(0.0, "... at frame curriculum_frames (linear in between, then constant)")
     curriculum_frames: int = option(500_000, "frames over which the start curriculum anneals")
     curriculum_cells: str = option("route", "where a curriculum start lies: route (a cell of the A* route) | free "
-                                            "(any free cell that reaches the goal, so side passages too)")
+                                            "(any free cell that reaches the goal, so side passages too)",
+                                   choices=("route", "free"))
 
     def __post_init__(self):
         super().__post_init__()

@@ -42,7 +42,7 @@ class DQNConfig(NavigationConfig):
     eps_init: float = option(1.0, "epsilon at frame 0")
     eps_end: float = option(0.05, "epsilon after eps_frames")
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
-    loss: str = option("huber", "huber | mse")
+    loss: str = option("huber", "huber | mse", choices=("huber", "mse"))
     double_dqn: bool = option(True, "double DQN target")
 
 

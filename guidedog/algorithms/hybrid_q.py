@@ -40,13 +40,16 @@ class HybridQConfig(QConfig):
                                         "value (0: unbounded)")
     coupling: str = option("joint", "joint: table and residual both fit the hybrid TD error; decoupled: the "
                                     "table is tabular q, the residual fits y - T[s, a]; advantage: the table is "
-                                    "tabular q, the residual fits y - max T[s] (objectives/hybrid_q.py)")
+                                    "tabular q, the residual fits y - max T[s] (objectives/hybrid_q.py)",
+                         choices=("joint", "decoupled", "advantage"))
     next_action: str = option("table", "decoupled/advantage: the table bootstraps from max T[s'] (table) or from "
-                                       "T[s', the hybrid's greedy action] (hybrid); joint needs table")
+                                       "T[s', the hybrid's greedy action] (hybrid); joint needs table",
+                            choices=("table", "hybrid"))
     residual_inputs: str = option("local", "what the residual reads: local (LiDAR, velocity, gyro, upright, "
-                                           "collision bit) | all (also GPS, heading, goal vector)")
+                                           "collision bit) | all (also GPS, heading, goal vector)",
+                                choices=("local", "all"))
     lr: float = option(5e-4, "Adam learning rate of the residual")
-    loss: str = option("huber", "residual loss: huber | mse")
+    loss: str = option("huber", "residual loss: huber | mse", choices=("huber", "mse"))
     target_tau: float = option(0.005, "Polyak rate of the residual's target copy per update (0: bootstrap from the "
                                       "online residual)")
     frames_per_batch: int = option(0, "frames collected between updates (all envs together); 0: num_envs")

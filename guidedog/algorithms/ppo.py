@@ -27,7 +27,7 @@ class PPOConfig(NavigationConfig):
     curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
     curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")
     curriculum_cells: str = option("free", "where a curriculum start lies: route (a cell of the A* route) | free "
-                                           "(any free cell that reaches the goal)")
+                                           "(any free cell that reaches the goal)", choices=("route", "free"))
     gamma: float = option(0.99, "discount")
     gae_lambda: float = option(0.95, "GAE lambda")
     lr: float = option(3e-4, "Adam learning rate at frame 0 (annealed linearly to lr_end)")

@@ -14,9 +14,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from guidedog.envs.batched import RESET_PROBABILITY
 from guidedog.training.trainer import Hook, Trainer
-
-RESET_PROBABILITY = "reset_probability"
 
 
 class ResetProbability(TensorDictModuleBase):
