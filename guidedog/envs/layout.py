@@ -97,16 +97,20 @@ class Layout:
     def from_file(cls, path: str | Path, **kwargs) -> Layout:
         """Load a text map from a file (the file's stem is the layout's name unless given)."""
         path = Path(path)
-        if not path.is_file():
+        if not _is_file(path):
             raise LayoutError(f"layout file {str(path)!r} does not exist")
         kwargs.setdefault("name", path.stem)
-        return cls.from_text(path.read_text(), **kwargs)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise LayoutError(f"layout file {str(path)!r} cannot be read as UTF-8 text: {e}") from None
+        return cls.from_text(text, **kwargs)
 
     @classmethod
     def builtin(cls, name: str) -> Layout:
         """One of the built-in layouts by name (see :func:`builtin_names`)."""
         path = _MAPS_DIR / f"{name}.txt"
-        if not path.is_file():
+        if not _is_file(path):
             raise LayoutError(f"unknown built-in layout {name!r}; choose one of {builtin_names()}")
         return cls.from_file(path, name=name)
 
@@ -124,8 +128,9 @@ class Layout:
             for cell in ped.waypoints:
                 self._check_cell(cell, f"pedestrian {i} route cell")
             lo, hi = ped.speed
-            if not 0 < lo <= hi:
-                raise LayoutError(f"layout {self.name!r}: pedestrian {i} speed range {ped.speed} is not 0 < lo <= hi")
+            if not 0 < lo <= hi < np.inf:
+                raise LayoutError(f"layout {self.name!r}: pedestrian {i} speed range {ped.speed} is not "
+                                  f"0 < lo <= hi < inf")
         distance = self._bfs(self.goal)
         if not np.isfinite(distance[self.start]):
             raise LayoutError(
@@ -312,6 +317,13 @@ def _parse_pedestrian(line: str, lineno: int, name: str) -> PedestrianRoute:
     return PedestrianRoute(tuple(cells), speed)
 
 
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except OSError:  # a name the OS rejects as a path (too long, ...) is no file
+        return False
+
+
 def builtin_names() -> list[str]:
     """Names of the built-in layouts."""
     return sorted(p.stem for p in _MAPS_DIR.glob("*.txt"))
@@ -328,7 +340,7 @@ def resolve_layout(layout: str | Path | Layout) -> Layout:
             return Layout.from_text(layout)
         if layout in builtin_names():
             return Layout.builtin(layout)
-        if Path(layout).is_file():
+        if _is_file(Path(layout)):
             return Layout.from_file(layout)
         raise LayoutError(f"unknown layout {layout!r}: not a built-in ({builtin_names()}) nor a file")
     raise LayoutError(f"layout must be a Layout, a name, a path or map text; got {type(layout).__name__}")
