@@ -293,3 +293,39 @@ def test_the_curriculum_reaches_collector_worker_processes(tmp_path):
     early = {float(r["start_distance"]) for r in records if int(r["frames"]) <= 16}
     late = {float(r["start_distance"]) for r in records if int(r["frames"]) > 96}
     assert len(early) > 3 and late == {fixed}
+
+
+class StopAt(Hook):
+    name = "stop_at_frames"
+
+    def __init__(self, frames):
+        self.frames = frames
+
+    def on_update(self, trainer):
+        if trainer.frames >= self.frames:
+            trainer.stop(f"{self.frames} frames")
+
+
+@pytest.mark.parametrize("algo", ["q", "dqn", "ppo", "hybrid_q"])
+def test_a_run_stopped_halfway_and_resumed_equals_the_unbroken_run(algo, tmp_path):
+    """Bit for bit: the checkpoint holds modules, optimisers, replay, every RNG, every sub-env's physics,
+    pedestrians and streams, the collector's carried tensordict, schedules and counters."""
+    extra = {"dqn": dict(frames_per_batch=32, learning_starts=64, batch_size=32, replay_size=1000),
+             "ppo": dict(frames_per_batch=64, minibatch_size=32, epochs=1)}.get(algo, {})
+    common = dict(layout="dynamic", num_envs=4, time_limit=20, train_time_limit=10, eval_episodes=2, progress=False,
+                  media=False, total_frames=256, eval_every=128, curriculum_start=0.9, curriculum_end=0.1,
+                  curriculum_frames=256, **extra)
+    train(algo, run_dir=str(tmp_path / "whole"), **common)
+    train(algo, run_dir=str(tmp_path / "split"), hooks=[StopAt(128)], **common)
+    assert load_checkpoint(tmp_path / "split")["counters"]["frames"] == 128
+    train(algo, resume=str(tmp_path / "split"), progress=False)
+    for name in ("episodes.csv", "evaluations.csv"):
+        whole, split = rows(tmp_path / "whole" / name), rows(tmp_path / "split" / name)
+        drop = {"wall_seconds"}
+        assert [{k: v for k, v in r.items() if k not in drop} for r in whole] == \
+               [{k: v for k, v in r.items() if k not in drop} for r in split], name
+    whole, split = load_checkpoint(tmp_path / "whole"), load_checkpoint(tmp_path / "split")
+    for module, weights in whole["modules"].items():
+        for key, value in weights.items():
+            if torch.is_tensor(value):
+                assert torch.equal(value, split["modules"][module][key]), (module, key)

@@ -146,6 +146,15 @@ class GuideDogEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self.sim.seed(seed)
 
+    def get_state(self) -> dict:
+        """The simulator's state (:meth:`BatchedSimulator.get_state`) and the last reset-time input: what a
+        checkpoint needs to continue these sub-envs exactly."""
+        return {"sim": self.sim.get_state(), "requested_probability": self._requested_probability}
+
+    def set_state(self, state: dict) -> None:
+        self.sim.set_state(state["sim"])
+        self._requested_probability = state["requested_probability"]
+
 
 def make_env(layout: str | Layout = "simple", num_envs: int = 1, seed: int | None = None, **options) -> GuideDogEnv:
     """The guide-dog world as a batched TorchRL env; ``options`` as :func:`guidedog.envs.load` plus ``reset``

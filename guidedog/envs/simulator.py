@@ -35,6 +35,9 @@ from guidedog.envs.lidar import LidarConfig
 from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading, yaw_quat
 from guidedog.envs.world import LIDAR_GEOMGROUP, World, WorldIndex
 
+# MjData's integration state (mjSTATE_INTEGRATION): mujoco.batch binds these as views of each simulation's state
+MJ_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl", "qfrc_applied",
+                   "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata", "plastic")
 SPAWN_CLEARANCE = 0.8  # metres between a curriculum start and any pedestrian (radius 0.2 + robot + margin)
 
 
@@ -306,6 +309,38 @@ class BatchedSimulator:
     def observation_shapes(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         """Per-sub-env shape and dtype of every key :meth:`step` returns."""
         return {k: (v.shape[1:], v.dtype) for k, v in self._obs.items()}
+
+    # ------------------------------------------------------------------ state (exact resume)
+    def get_state(self) -> dict:
+        """Everything the sub-envs' future depends on: MuJoCo's integration state of every simulation (qpos, qvel,
+        act, ctrl, warm start, time, ...: ``mjSTATE_INTEGRATION``), the episode counters, the pedestrians' targets
+        and speeds, each sub-env's random stream and the latest observation. :meth:`set_state` restores it bit
+        for bit into a simulator of the same layout and size."""
+        state = {
+            "physics": {f: self.batch.bind(f).copy() for f in MJ_STATE_FIELDS},
+            "steps": self.steps.copy(), "start_probability": self.start_probability.copy(),
+            "ped_targets": self.ped_targets.copy(), "ped_speeds": self.ped_speeds.copy(),
+            "rngs": [rng.get_state() for rng in self.rngs], "seed": self.seed_value,
+            "observation": self.observation(),
+        }
+        if self.randomisation.friction is not None:
+            state["friction"] = self.batch.expand("geom_friction").copy()
+        return state
+
+    def set_state(self, state: dict) -> None:
+        if len(state["rngs"]) != self.num_envs:
+            raise ValueError(f"a state of {len(state['rngs'])} sub-envs does not fit {self.num_envs}")
+        for f, value in state["physics"].items():
+            self.batch.bind(f)[...] = value
+        self.steps[:], self.start_probability[:] = state["steps"], state["start_probability"]
+        self.ped_targets[...], self.ped_speeds[...] = state["ped_targets"], state["ped_speeds"]
+        for rng, saved in zip(self.rngs, state["rngs"]):
+            rng.set_state(saved)
+        self.seed_value = state["seed"]
+        if "friction" in state:
+            self.batch.expand("geom_friction")[...] = state["friction"]
+        for k, v in state["observation"].items():
+            self._obs[k][...] = v
 
     @property
     def pedestrian_positions(self) -> np.ndarray:

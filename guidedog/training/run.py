@@ -129,7 +129,8 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
                       total_frames=cfg.total_frames, max_episodes=cfg.max_episodes, hooks=hooks,
                       modules=parts.modules, optimizers={"optimizer": optimizer} if optimizer is not None else {},
                       meta={"algorithm": cfg.algorithm, "layout": layout.name}, run_dir=folder.path,
-                      num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None, seed=cfg.seed)
+                      num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None, seed=cfg.seed,
+                      replay_limit_mb=cfg.checkpoint_replay_mb)
     if cfg.resume:
         _restore(trainer, folder)
     return trainer

@@ -65,7 +65,7 @@ class Trainer:
     def __init__(self, env, policy, updater, *, total_frames: int, max_episodes: int = 0,
                  hooks: Sequence[Hook] = (), modules: dict | None = None, optimizers: dict | None = None,
                  meta: dict | None = None, run_dir: str | Path | None = None, num_workers: int = 1,
-                 torch_threads: int | None = 1, seed: int | None = None):
+                 torch_threads: int | None = 1, seed: int | None = None, replay_limit_mb: float = 1024):
         self.env, self.policy, self.updater = env, policy, updater
         self.total_frames, self.max_episodes = int(total_frames), int(max_episodes)
         self.hooks = list(hooks)
@@ -84,6 +84,9 @@ class Trainer:
         self.stop_reason: str | None = None
         self.collector = None
         self.state: dict = {}  # per-iteration facts hooks share (e.g. "evaluation": the result just computed)
+        self.replay_limit_mb = replay_limit_mb
+        self._last_carrier: TensorDictBase | None = None  # the collector's carried tensordict when it stopped
+        self._pending: dict | None = None  # world state and RNGs of a checkpoint, applied once the collector exists
 
     # ------------------------------------------------------------------ budget
     @property
@@ -121,6 +124,7 @@ class Trainer:
                                         num_workers=self.num_workers,
                                         init_random_frames=self.updater.init_random_frames(self.frames),
                                         seed=self.seed if self.num_workers > 1 else None)
+        self._apply_pending()
         try:
             for batch in self.collector:
                 self.state = {}
@@ -136,6 +140,8 @@ class Trainer:
                 if self.done:
                     break
         finally:
+            carrier = getattr(self.collector, "_carrier", None)
+            self._last_carrier = carrier.clone() if carrier is not None and self.num_workers == 1 else None
             self.collector.shutdown(close_env=self.num_workers > 1)
             self.collector = None
 
@@ -148,23 +154,42 @@ class Trainer:
         return next((h for h in self.hooks if h.key == name), None)
 
     # ------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict:
-        return {
+    def _world(self):
+        """The single-process env's own state holder (the batched guide-dog env under its transforms), or None."""
+        if self.num_workers > 1:
+            return None
+        base = getattr(self.env, "base_env", self.env)
+        return base if hasattr(base, "get_state") else None
+
+    def state_dict(self, full: bool = True) -> dict:
+        """Everything this run's future depends on. ``full``: also the world (every sub-env's physics, pedestrians
+        and random streams, and the collector's carried tensordict: observations and episode statistics so far)
+        and the replay buffer (if it holds at most ``replay_limit_mb``), so a resume continues bit for bit."""
+        replay = full and getattr(self.updater, "replay_bytes", 0) <= self.replay_limit_mb * 2**20
+        state = {
             "meta": self.meta,
             "counters": {"frames": self.frames, "episodes": self.episodes},
             "modules": {k: m.state_dict() for k, m in self.modules.items()},
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items() if o is not None},
-            "updater": self.updater.state_dict(),
+            "updater": self.updater.state_dict(replay=replay),
             "hooks": {h.key: h.state_dict() for h in self.hooks},
-            "rng": {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()},  # noqa: NPY002 - the global one,
+            "rng": {"torch": torch.get_rng_state(), "python": random.getstate(),
+                    "numpy": np.random.get_state()},  # noqa: NPY002 - the global one libraries draw from
         }
+        world = self._world()
+        if full and world is not None:
+            carrier = getattr(self.collector, "_carrier", None) if self.collector is not None else self._last_carrier
+            state["world"] = {"env": world.get_state(), "carrier": None if carrier is None else carrier.clone()}
+        return state
 
-    def save(self, path: str | Path) -> None:
-        """Write a checkpoint of everything this run's future depends on (atomically)."""
-        save_checkpoint(path, self.state_dict())
+    def save(self, path: str | Path, full: bool = True) -> None:
+        """Write a checkpoint (atomically); ``full=False`` leaves out the world and the replay buffer."""
+        save_checkpoint(path, self.state_dict(full))
 
     def load_state_dict(self, state: dict, path: str | Path = "checkpoint") -> None:
-        """Restore from a checkpoint's state (as :func:`~guidedog.training.checkpoint.load_checkpoint` returns)."""
+        """Restore from a checkpoint's state (as :func:`~guidedog.training.checkpoint.load_checkpoint` returns).
+        The world and the random streams are applied when the collector has been built (building it resets the
+        envs and may draw random numbers), so the run continues where the checkpoint left it."""
         restore_state(state, self.modules, self.optimizers, path)
         self.frames = int(state["counters"]["frames"])
         self.episodes = int(state["counters"].get("episodes", 0))
@@ -173,8 +198,21 @@ class Trainer:
         for hook in self.hooks:
             if hook.key in saved_hooks:
                 hook.load_state_dict(saved_hooks[hook.key])
-        rng = state["rng"]
+        self._pending = {"rng": state["rng"], "world": state.get("world") if self._world() is not None else None}
+        if self._pending["world"] is None:
+            self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        if self._pending is None:
+            return
+        world = self._pending["world"]
+        if world is not None:
+            self._world().set_state(world["env"])
+            if world["carrier"] is not None and self.collector is not None:
+                self.collector._carrier.update(world["carrier"])
+        rng = self._pending["rng"]
         torch.set_rng_state(rng["torch"])
         random.setstate(rng["python"])
         if "numpy" in rng:
-            np.random.set_state(rng["numpy"])  # noqa: NPY002 - libraries draw from the global one
+            np.random.set_state(rng["numpy"])  # noqa: NPY002 - the global one libraries draw from
+        self._pending = None

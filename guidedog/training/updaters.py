@@ -57,7 +57,7 @@ class OnPolicyUpdater:
         self.entropy = metrics.get("train/entropy")
         return metrics
 
-    def state_dict(self) -> dict:
+    def state_dict(self, replay: bool = True) -> dict:
         return {"entropy": self.entropy}
 
     def load_state_dict(self, state: dict) -> None:
@@ -108,10 +108,25 @@ class OffPolicyUpdater:
                     metrics = self._gradient_step(self.replay.sample())
         return metrics
 
-    def state_dict(self) -> dict:
-        return {}  # the replay buffer is not saved yet: a resumed off-policy run refills it
+    def state_dict(self, replay: bool = True) -> dict:
+        """The target updater's step counter and (``replay``) the replay buffer's storage, sampler and writer."""
+        state = {"target_counter": getattr(self.parts.target_updater, "counter", None)}
+        if replay and self.replay is not None:
+            state["replay"] = self.replay.state_dict()
+        return state
 
-    def load_state_dict(self, state: dict) -> None: ...
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("target_counter") is not None:
+            self.parts.target_updater.counter = state["target_counter"]
+        if "replay" in state and self.replay is not None:
+            self.replay.load_state_dict(state["replay"])
+
+    @property
+    def replay_bytes(self) -> int:
+        """Bytes the replay buffer's storage holds now (0 without one)."""
+        storage = getattr(self.replay, "_storage", None)
+        data = getattr(storage, "_storage", None)
+        return int(data.bytes()) if data is not None and hasattr(data, "bytes") else 0
 
 
 def make_updater(family: str, parts):

@@ -18,7 +18,7 @@ class CheckpointHook(Hook):
     def on_update(self, trainer: Trainer) -> None:
         if "evaluation" in trainer.state:
             if trainer.state.get("improved"):
-                trainer.save(self.folder / "best.pt")
+                trainer.save(self.folder / "best.pt", full=False)  # for evaluation: no world, no replay
             trainer.save(self.folder / "last.pt")
 
     def on_end(self, trainer: Trainer) -> None:

@@ -63,9 +63,13 @@ class EvaluationHook(Hook):
             writer.writerow(result)
 
     def state_dict(self) -> dict:
-        return {"best": self.best, "next_eval": self.next_eval, "evaluations": self.evaluations}
+        base = getattr(self.env, "base_env", self.env)  # its random streams decide the next evaluation's episodes
+        return {"best": self.best, "next_eval": self.next_eval, "evaluations": self.evaluations,
+                "env": base.get_state() if hasattr(base, "get_state") else None}
 
     def load_state_dict(self, state: dict) -> None:
         self.best = state.get("best", self.best)
         self.next_eval = state.get("next_eval")
         self.evaluations = list(state.get("evaluations", []))
+        if state.get("env") is not None:
+            getattr(self.env, "base_env", self.env).set_state(state["env"])
