@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -122,12 +123,20 @@ def _convert(key: str, raw: str, tp) -> Any:
                 return False
             raise ValueError
         if tp is int:
-            value = float(text.replace("_", ""))
-            if value != int(value):
+            digits = text.replace("_", "")
+            try:
+                return int(digits)  # exact, however long (a float would round 2**63 + 1)
+            except ValueError:
+                pass
+            value = float(digits)  # 1e3 is an int too; inf and nan are not
+            if not math.isfinite(value) or value != int(value):
                 raise ValueError
             return int(value)
         if tp is float:
-            return float(text.replace("_", ""))
+            value = float(text.replace("_", ""))
+            if math.isnan(value):  # nan would slip past every minimum check (inf is a value: no clipping, ...)
+                raise ValueError
+            return value
         if tp is str:
             return text
         if origin in (list, tuple):

@@ -9,8 +9,11 @@ Every bug the fuzzing found is kept as an ``@example``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+import re
+import typing
 from datetime import timedelta
 from pathlib import Path
 
@@ -18,6 +21,9 @@ import numpy as np
 from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
+from guidedog.algorithms import available, get_algorithm
+from guidedog.config import ConfigError, apply_overrides, parse_overrides
+from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS
 from guidedog.envs.layout import Layout, LayoutError, builtin_names, resolve_layout
 
 SCALE = max(1, int(os.environ.get("GUIDEDOG_FUZZ_SCALE", "1")))
@@ -240,3 +246,122 @@ def test_layout_names_resolve_or_raise_layout_error(name):
         assert one_line(str(e)), repr(str(e)[:200])
     else:
         check_layout(layout, (20, 20))
+
+
+# ====================================================================== key=value command lines
+ALGORITHMS = available()
+CONFIG_CLASSES = {name: type(get_algorithm(name).default_config()) for name in ALGORITHMS}
+FIELD_NAMES = sorted({f.name for cls in CONFIG_CLASSES.values() for f in dataclasses.fields(cls)})
+NUMBERS = ["0", "1", "-1", "4", "64", "0.5", "1e-3", "1e3", "1_000", " 7 ", "+3", "-0", "0x10", "1.", ".5", "5e-1",
+           "nan", "NaN", "-nan", "inf", "-inf", "Infinity", "1e400", "-1e400", "1e309", "9" * 30, "9" * 400,
+           "9" * 5000, "12345678901234567891", "2**31", "1/2", "١٢"]
+WORDS = ["", " ", "true", "False", "yes", "off", "none", "null", "None", "csv", "tensorboard", "huber", "mse", "route",
+         "free", "progress", "thesis", "joint", "local", "all", "table", "last", "simple", "dynamic", "lidar",
+         "[]", "[", "]", "[]]", "[[1]]", "[1,2]", "(1,2)", "[1,,2]", "[a,b]", "[lidar,gps]", "[lidar,nope]", "(", ")",
+         "[1,[2,3]]", "[,]", "[256,256]", "a=b", "==", "\x00", "\n", "é", "🐕", "\u2028", "'", '"', "\\", "%s", "{}"]
+
+
+@st.composite
+def override_values(draw) -> str:
+    return draw(st.one_of(
+        st.sampled_from(NUMBERS), st.sampled_from(WORDS),
+        st.integers(-(10**25), 10**25).map(str),
+        st.floats(allow_nan=True, allow_infinity=True).map(repr),
+        st.lists(st.one_of(st.sampled_from(NUMBERS + WORDS), st.integers(-5, 300).map(str)), max_size=4).map(
+            lambda items: draw(st.sampled_from(["[{}]", "({})", "{}", "[{}", "{}]"])).format(",".join(items))),
+        st.text(max_size=20),
+    ))
+
+
+@st.composite
+def override_keys(draw) -> str:
+    key = draw(st.one_of(st.sampled_from(FIELD_NAMES), st.sampled_from(FIELD_NAMES), st.sampled_from(FIELD_NAMES),
+                         st.sampled_from(["", "-", "--", "seeds", "Seed", "hidden_", "lr ", " lr", "algo", "_"]),
+                         st.text(max_size=12)))
+    style = draw(st.sampled_from(["plain", "plain", "dashes", "double_dash"]))
+    if style == "dashes":
+        key = key.replace("_", "-")
+    elif style == "double_dash":
+        key = "--" + key
+    return key
+
+
+FIELDS = {f.name: (f, typing.get_type_hints(cls)[f.name]) for cls in CONFIG_CLASSES.values()
+          for f in dataclasses.fields(cls)}
+
+
+@st.composite
+def typed_values(draw, key: str) -> str:
+    """A value of the field's own type (often one it accepts), so the happy path is fuzzed too."""
+    f, tp = FIELDS[key]
+    if f.metadata.get("choices"):
+        return draw(st.sampled_from([str(c) for c in f.metadata["choices"]]))
+    if tp is bool:
+        return draw(st.sampled_from(["true", "false", "1", "0", "yes", "no", "on", "off", "True", "FALSE"]))
+    if tp is int:
+        return draw(st.one_of(st.integers(-3, 10**6).map(str), st.sampled_from(["1e3", "1_000", "2.0", " 5 "])))
+    if tp is float:
+        return draw(st.one_of(st.floats(-10, 10).map(repr), st.sampled_from(["inf", "-inf", "1e-3", "0", "1"])))
+    if typing.get_origin(tp) is tuple and typing.get_args(tp)[0] is int:
+        items = draw(st.lists(st.integers(-2, 300), max_size=3))
+        return draw(st.sampled_from(["[{}]", "({})", "{}"])).format(",".join(map(str, items)))
+    if typing.get_origin(tp) is tuple:
+        keys = draw(st.lists(st.sampled_from([*DEFAULT_OBSERVATION_KEYS, "nope"]), max_size=6))
+        return "[" + ",".join(keys) + "]"
+    return draw(st.one_of(st.sampled_from(WORDS), st.text(max_size=10)))
+
+
+@st.composite
+def command_lines(draw) -> list[str]:
+    argv = []
+    for _ in range(draw(st.integers(0, 4))):
+        kind = draw(st.integers(0, 19))
+        if kind == 0:  # not key=value at all
+            argv.append(draw(st.sampled_from(["", "=", "=1", "seed", "--seed", "-x", "==1", "seed:1", "seed = 1"])))
+        elif kind <= 14:
+            key = draw(st.sampled_from(sorted(FIELDS)))
+            argv.append(f"{key}={draw(typed_values(key))}")
+        else:
+            argv.append(f"{draw(override_keys())}={draw(override_values())}")
+    return argv
+
+
+def check_config(cfg, cls) -> None:
+    """A config apply_overrides returns: its class, every value of its field's type, and it validates again."""
+    assert type(cfg) is cls
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        value, tp = getattr(cfg, f.name), hints[f.name]
+        origin = typing.get_origin(tp)
+        if origin is tuple:
+            inner = typing.get_args(tp)[0]
+            assert isinstance(value, tuple) and all(type(v) is inner for v in value), (f.name, value)
+        else:
+            assert type(value) is tp or (tp is float and type(value) is int), (f.name, value)
+        if tp is float:
+            assert not math.isnan(value), (f.name, value)
+    dataclasses.replace(cfg)  # validates again (choices, minimum, the config's own checks)
+    assert apply_overrides(cfg, {}) == cfg
+
+
+@fuzz(400)
+@given(st.sampled_from(ALGORITHMS), command_lines())
+@example("ppo", ["seed=inf"])  # found: OverflowError (int of an infinite float)
+@example("q", ["num_envs=1e400"])
+@example("dqn", ["total_frames=" + "9" * 5000])  # found: OverflowError (more digits than int() takes)
+@example("q", ["seed=12345678901234567891"])  # found: read through a float, silently 12345678901234567168
+@example("ppo", ["lr=nan"])  # found: NaN accepted for a float (passes every minimum check)
+@example("dqn", ["hidden=[inf]"])
+def test_command_lines_give_a_config_or_config_error(algorithm, argv):
+    defaults = get_algorithm(algorithm).default_config()
+    try:
+        cfg = apply_overrides(defaults, argv)
+    except ConfigError as e:
+        assert one_line(str(e)), repr(str(e))
+        event("ConfigError")
+        return
+    event("config")
+    check_config(cfg, type(defaults))
+    seed = parse_overrides(argv).get("seed", "").strip()
+    if re.fullmatch(r"[+-]?[0-9][0-9_]*", seed):  # an integer is read exactly, however long
+        assert cfg.seed == int(seed.replace("_", ""))
