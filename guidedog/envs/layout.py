@@ -15,6 +15,7 @@ World coordinates put the arena's centre at the origin, x to the right (increasi
 from __future__ import annotations
 
 import heapq
+import re
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -330,7 +331,8 @@ def builtin_names() -> list[str]:
 
 
 def resolve_layout(layout: str | Path | Layout) -> Layout:
-    """Accept a Layout, a built-in name, a path to a text map, or the text itself."""
+    """Accept a Layout, a built-in name, a held-out maze name (``heldout_static_007``), a path to a text map, or
+    the text itself."""
     if isinstance(layout, Layout):
         return layout
     if isinstance(layout, Path):
@@ -340,6 +342,9 @@ def resolve_layout(layout: str | Path | Layout) -> Layout:
             return Layout.from_text(layout)
         if layout in builtin_names():
             return Layout.builtin(layout)
+        held = re.fullmatch(r"(heldout_[a-z]+)_[0-9]{3}", layout)  # a maze of a held-out set (envs/mazes.py)
+        if held and _is_file(_MAPS_DIR / held[1] / f"{layout}.txt"):
+            return Layout.from_file(_MAPS_DIR / held[1] / f"{layout}.txt")
         if _is_file(Path(layout)):
             return Layout.from_file(layout)
         raise LayoutError(f"unknown layout {layout!r}: not a built-in ({builtin_names()}) nor a file")
