@@ -1,10 +1,12 @@
-"""The ``guidedog`` command: train, evaluate, render, study, bench.
+"""The ``guidedog`` command: train, evaluate, render, study, bench, mazes.
 
     guidedog train ALGO [key=value ...]                 # as a recipe; `guidedog train ppo --help` lists the keys
     guidedog eval RUN_DIR [checkpoint=last|best] [episodes=100] [layout=NAME|FILE] [seed=N]
     guidedog render RUN_DIR [out=episode.mp4] [checkpoint=last|best] [layout=NAME|FILE] [seed=N]
     guidedog study [key=value ...]                      # as recipes/compare.py
     guidedog bench NAME [args ...]                      # benchmarks/NAME.py of a source checkout
+    guidedog mazes export [set=heldout_static|heldout_dynamic|stream] [count=N] [out=DIR] [pictures=true]
+    guidedog mazes show [seed=N] [count=N] [out=FILE.png] [pedestrians=K ...]   # a picture of generated mazes
 
 Every error caused by the input is one line, ``error: ...``, and exit status 1 (``GUIDEDOG_DEBUG=1``: traceback).
 """
@@ -13,13 +15,13 @@ from __future__ import annotations
 
 import runpy
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from guidedog.config import Validated, apply_overrides, help_text, option
 from guidedog.errors import one_line_errors
 
-COMMANDS = ("train", "eval", "render", "study", "bench")
+COMMANDS = ("train", "eval", "render", "study", "bench", "mazes")
 
 
 @dataclass
@@ -118,6 +120,88 @@ def cmd_bench(argv: list[str]) -> None:
         raise ValueError(f"usage: guidedog bench NAME [args ...]; NAME is one of {', '.join(names)}")
     sys.argv = [str(folder / f"{argv[0]}.py"), *argv[1:]]
     runpy.run_path(sys.argv[0], run_name="__main__")
+
+
+@dataclass
+class _MazeKnobKeys(Validated):
+    """The knobs of guidedog.envs.mazes.generate (MazeKnobs) as keys."""
+
+    size: int = option(20, "maze extent in cells, outer wall included (square; <= 20, walled in when smaller)",
+                       minimum=1)
+    corridor_width: int = option(2, "cells per corridor lane (>= 2)", minimum=2)
+    max_rooms: int = option(3, "labmaze rooms (at most)", minimum=0)
+    room_min_size: int = option(3, "smallest room in labmaze units (3: two lanes, 5 cells)", minimum=3)
+    room_max_size: int = option(5, "largest room in labmaze units", minimum=3)
+    dead_ends: str = option("keep", "keep | fill (dead-end corridors become wall) | open (knocked through)",
+                            choices=("keep", "fill", "open"))
+    extra_connections: float = option(0.0, "labmaze's probability of extra doors between regions (loops)",
+                                      minimum=0.0)
+    pedestrians: int = option(0, "pedestrian loops crossing the route", minimum=0)
+    pedestrian_speed: tuple[float, float] = option((0.5, 1.2), "pedestrian speeds are drawn within (lo, hi) m/s")
+    min_distance: float = option(6.0, "metres (geodesic) between start and goal", minimum=0.0)
+    retries: int = option(20, "labmaze mazes tried per layout before giving up", minimum=1)
+
+
+@dataclass
+class _MazesExportKeys(Validated):
+    set: str = option("heldout_static", "heldout_static | heldout_dynamic (fixed knobs) | stream (the training "
+                      "stream, with the knobs below)", choices=("heldout_static", "heldout_dynamic", "stream"))
+    count: int = option(0, "layouts to write (0: the whole held-out set; the stream needs a count)", minimum=0)
+    out: str = option("mazes", "folder for <name>.txt (a text map for layout=FILE), <name>.png and index.csv")
+    pictures: bool = option(False, "also a PNG picture per layout")
+    seed: int = option(0, "the training stream's seed (set=stream)", minimum=0)
+    overwrite: bool = option(False, "replace files already in out")
+
+
+@dataclass
+class _MazesShowKeys(Validated):
+    seed: int = option(0, "set=seeds: the first maze seed (generate(seed + i)); set=stream: the stream's seed",
+                       minimum=0)
+    set: str = option("seeds", "seeds | stream | heldout_static | heldout_dynamic (its first count layouts)",
+                      choices=("seeds", "stream", "heldout_static", "heldout_dynamic"))
+    count: int = option(1, "mazes in the picture", minimum=1)
+    cols: int = option(4, "mazes per row", minimum=1)
+    out: str = option("maze.png", "PNG file")
+
+
+# base classes list their fields last-first: the command's own keys come before the generator's knobs
+@dataclass
+class MazesExportConfig(_MazeKnobKeys, _MazesExportKeys):
+    pass
+
+
+@dataclass
+class MazesShowConfig(_MazeKnobKeys, _MazesShowKeys):
+    pass
+
+
+def cmd_mazes(argv: list[str]) -> None:
+    from guidedog.envs import mazes
+
+    actions = {"export": MazesExportConfig, "show": MazesShowConfig}
+    if not argv or argv[0] not in actions:
+        if argv and argv[0] in ("-h", "--help", "help"):
+            print("\n".join(line.strip() for line in __doc__.splitlines() if "guidedog mazes" in line))
+            raise SystemExit(0)
+        raise ValueError("usage: guidedog mazes export|show [key=value ...] (see guidedog mazes export --help)")
+    cfg = _parse(actions[argv[0]](), argv[1:])
+    values = {f.name: getattr(cfg, f.name) for f in fields(_MazeKnobKeys)}
+    knob_set = mazes.MazeKnobs(**values)
+    knobs = knob_set.changed() | ({"retries": cfg.retries} if cfg.retries != mazes.MazeKnobs().retries else {})
+    if argv[0] == "export":
+        items = mazes.layouts_of(cfg.set, cfg.count or None, cfg.seed, **knobs)
+        paths = mazes.export(items, cfg.out, pictures=cfg.pictures, overwrite=cfg.overwrite)
+        extra = " and pictures" if cfg.pictures else ""
+        print(f"{cfg.out}: {len(paths)} text maps of {cfg.set}{extra}, index.csv (e.g. layout={paths[0]})")
+        return
+    if Path(cfg.out).suffix.lower() != ".png":
+        raise ValueError(f"out must end in .png, got {cfg.out!r}")
+    if cfg.set == "seeds":
+        layouts = [mazes.generate(cfg.seed + i, **knobs) for i in range(cfg.count)]
+    else:
+        layouts = [layout for _, layout in mazes.layouts_of(cfg.set, cfg.count, cfg.seed, **knobs)]
+    path = mazes.draw_grid(layouts, cfg.out, cols=cfg.cols)
+    print(f"{path}: {', '.join(layout.name for layout in layouts)}")
 
 
 def main(argv: list[str] | None = None) -> None:
