@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
+import itertools
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -98,9 +99,12 @@ class MazeKnobs:
         if not (_is_int(w) and w >= 2):
             bad(f"corridor_width must be an int >= 2 cells, got {w!r}")
         smallest = 2 * (w + 1) + 1  # two lanes and three walls
+        if smallest > min(GRID):
+            bad(f"corridor_width={w} is too wide: two lanes and their walls need {smallest} cells, the grid has "
+                f"{GRID}")
         if not all(smallest <= s <= g for s, g in zip(size, GRID)):
-            bad(f"size {size} must lie within {smallest} (two lanes of corridor_width={w} and their walls) and "
-                f"the grid {GRID} in each direction")
+            bad(f"size {size} must be at least {smallest} cells (two lanes of corridor_width={w} and their walls) "
+                f"and at most the grid {GRID} in each direction")
         lanes = tuple((s - 1) // (w + 1) for s in size)
         object.__setattr__(self, "_lanes", lanes)
         if not (_is_int(self.max_rooms) and self.max_rooms >= 0):
@@ -128,6 +132,10 @@ class MazeKnobs:
             bad(f"min_distance must be >= 0 metres, got {self.min_distance!r}")
         if not (_is_int(self.retries) and self.retries >= 1):
             bad(f"retries must be an int >= 1, got {self.retries!r}")
+        for key, kind in (("corridor_width", int), ("max_rooms", int), ("room_min_size", int),
+                          ("room_max_size", int), ("extra_connections", float), ("pedestrians", int),
+                          ("min_distance", float), ("retries", int)):
+            object.__setattr__(self, key, kind(getattr(self, key)))  # numpy scalars too: names hash plain values
 
     def changed(self) -> dict:
         """The knobs that differ from the defaults (``retries`` left out: it changes no layout it finds)."""
@@ -180,7 +188,7 @@ def generate(seed: int, *, name: str | None = None, **knobs) -> Layout:
         return Layout.from_text(text + "".join(lines), name=name, shape=GRID, cell_size=CELL_SIZE)
     if longest < k.min_distance:
         raise LayoutError(f"maze seed {seed}: no start and goal {k.min_distance:g} m apart (geodesic) in "
-                          f"{k.retries} mazes; the farthest pair was {longest:g} m: lower min_distance or "
+                          f"{k.retries} mazes; the farthest found was {longest:g} m: lower min_distance or "
                           f"enlarge the maze")
     raise LayoutError(f"maze seed {seed}: could not place {k.pedestrians} pedestrian loops crossing the route "
                       f"(apart from each other and {START_CLEARANCE:g} m from the start) in {k.retries} mazes: "
@@ -299,18 +307,26 @@ def _covered(free: np.ndarray, w: int) -> np.ndarray:
 
 
 def _bfs(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
-    dist = np.full(walls.shape, np.inf)
-    dist[source] = 0
-    queue = deque([source])
+    """4-connected BFS distances (cells) from ``source``; inf in walls and cells it cannot reach."""
     rows, cols = walls.shape
+    width = cols + 2  # on a wall-padded, flattened grid every neighbour is an index step away
+    blocked = np.pad(walls, 1, constant_values=True).ravel().tolist()
+    dist = [-1] * len(blocked)
+    first = (source[0] + 1) * width + source[1] + 1
+    dist[first] = 0
+    queue = deque([first])
+    steps = (-width, width, -1, 1)
     while queue:
-        r, c = queue.popleft()
-        for dr, dc in _MOVES:
-            nr, nc = r + dr, c + dc
-            if 0 <= nr < rows and 0 <= nc < cols and not walls[nr, nc] and dist[nr, nc] == np.inf:
-                dist[nr, nc] = dist[r, c] + 1
-                queue.append((nr, nc))
-    return dist
+        i = queue.popleft()
+        d = dist[i] + 1
+        for step in steps:
+            j = i + step
+            if dist[j] < 0 and not blocked[j]:
+                dist[j] = d
+                queue.append(j)
+    out = np.array(dist, dtype=float).reshape(rows + 2, width)[1:-1, 1:-1]
+    out[out < 0] = np.inf
+    return out
 
 
 def _start_goal(walls: np.ndarray, min_distance: float, rng: np.random.RandomState, tries: int = 8):
@@ -446,10 +462,21 @@ def _distance_to_loop(layout: Layout, waypoints, xy) -> float:
 
 # -------------------------------------------------------------------------------------------------------- sets
 def stream_seeds(seed: int = 0) -> Iterator[int]:
-    """The maze seeds of the training stream ``seed``: drawn from :data:`TRAINING_SEEDS` by a seeded generator."""
-    rng = np.random.RandomState(np.array([seed & 0xFFFFFFFF, seed >> 32, 0x73747265], dtype=np.uint32))
-    while True:
-        yield int(rng.randint(TRAINING_SEEDS.start, TRAINING_SEEDS.stop, dtype=np.int64))
+    """The maze seeds of training stream ``seed``: a seeded permutation of :data:`TRAINING_SEEDS`, so no seed
+    repeats within 2**32 draws and different streams do not run in step."""
+    keys = np.random.RandomState(np.array([seed & 0xFFFFFFFF, seed >> 32, 0x73747265], dtype=np.uint32))
+    k1, k2 = (int(v) for v in keys.randint(0, 2**32, size=2, dtype=np.int64))
+    for i in itertools.count():
+        yield _mix32(_mix32((i + k1) & 0xFFFFFFFF) ^ k2)
+
+
+def _mix32(x: int) -> int:
+    """MurmurHash3's 32-bit finaliser: a bijection of [0, 2**32) that scrambles every bit."""
+    x ^= x >> 16
+    x = (x * 0x85EBCA6B) & 0xFFFFFFFF
+    x ^= x >> 13
+    x = (x * 0xC2B2AE35) & 0xFFFFFFFF
+    return x ^ (x >> 16)
 
 
 def stream(seed: int = 0, **knobs) -> Iterator[Layout]:
@@ -514,7 +541,7 @@ def layouts_of(set_name: str, count: int | None = None, seed: int = 0, **knobs) 
     training stream ``seed`` with ``knobs``."""
     if set_name == "stream":
         if count is None:
-            raise LayoutError("the training stream is endless: give a count")
+            raise LayoutError("the training stream is endless: give a count (count=N)")
         seeds = stream_seeds(seed)
         MazeKnobs.make(knobs)
         return [(s, generate(s, **knobs)) for s, _ in zip(seeds, range(count))]
