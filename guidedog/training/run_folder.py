@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import csv
 import fcntl
+import json
 import os
 from pathlib import Path
 
-from guidedog.config import ConfigError, load_config, save_config
+from guidedog.config import ConfigError, load_config, to_dict
 
 
 class RunFolderError(ValueError):
@@ -47,7 +48,7 @@ class RunFolder:
             )
         folder.path.mkdir(parents=True, exist_ok=True)
         folder.lock()
-        save_config(config, folder.config_path)
+        write_atomic(folder.config_path, json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
         return folder
 
     @classmethod
@@ -108,6 +109,17 @@ class RunFolder:
         return moved
 
 
+def write_atomic(path: str | Path, text: str) -> None:
+    """``path`` holds either its old content or all of ``text``, whenever the process dies."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 def _split_csv(path: Path, column: str, limit: float) -> int:
     if not path.exists():
         return 0
@@ -115,8 +127,9 @@ def _split_csv(path: Path, column: str, limit: float) -> int:
         reader = csv.reader(f)
         header = next(reader, None)
         rows = list(reader)
-    if header is None or column not in header:
-        return 0
+    if header is None or column not in header:  # a header torn by a crash: keep the file aside, start afresh
+        os.replace(path, path.with_name(path.stem + ".torn.csv"))
+        return len(rows)
     i = header.index(column)
     kept = [len(r) == len(header) and _number(r[i]) <= limit for r in rows]
     keep = [r for r, k in zip(rows, kept) if k]

@@ -10,6 +10,7 @@ from pathlib import Path
 from guidedog.logging import to_jsonable
 from guidedog.training.media import episode_media
 from guidedog.training.plots import plot_training
+from guidedog.training.run_folder import write_atomic
 from guidedog.training.trainer import Hook, Trainer
 
 
@@ -40,7 +41,7 @@ class SummaryHook(Hook):
             summary.update(episode_media(env, self.greedy, self.time_limit, self.layout, self.folder,
                                          f"{self.info['algorithm']} greedy episode"))
             env.close()
-        (self.folder / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2) + "\n")
+        write_atomic(self.folder / "summary.json", json.dumps(to_jsonable(summary), indent=2) + "\n")
         self.summary = summary
         print(format_summary(summary))
 
