@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-EVENT_KEYS = ("collision", "fell", "reached_goal", "timed_out")  # the bool events of every macro-step
+EVENT_KEYS = ("collision", "fell", "reached_goal", "timed_out", "diverged")  # the bool events of every macro-step
 
 
 @dataclass(frozen=True)
@@ -86,25 +86,30 @@ def detect_events(
     steps: np.ndarray,
     goal_xy: np.ndarray,
     cfg: EventConfig,
+    diverged: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The events of one macro-step for a batch of robots.
 
-    ``steps`` counts macro-steps taken in the episode including this one. A fall or NaN state beats arrival;
-    ``timed_out`` only applies when nothing terminated the episode.
+    ``steps`` counts macro-steps taken in the episode including this one. ``diverged``: the physics broke down
+    (the caller's check of the simulation state; a non-finite position or tilt counts too): the episode ends as
+    diverged, neither a fall nor an arrival. A fall beats arrival; ``timed_out`` only applies when nothing
+    terminated the episode.
     """
     xy = np.asarray(xy, dtype=float)
     upright = np.asarray(upright, dtype=float)
     broken = ~np.isfinite(upright) | ~np.all(np.isfinite(xy), axis=-1)
-    fell = broken | (upright < cfg.fall_upright)
+    diverged = broken if diverged is None else broken | np.asarray(diverged, dtype=bool)
+    fell = (upright < cfg.fall_upright) & ~diverged
     dist = np.linalg.norm(xy - np.asarray(goal_xy), axis=-1)
-    reached = (dist < cfg.goal_radius) & ~fell
-    terminated = fell | reached
+    reached = (dist < cfg.goal_radius) & ~fell & ~diverged
+    terminated = fell | reached | diverged
     timed_out = (np.asarray(steps) >= cfg.time_limit) & ~terminated
     return {
-        "collision": np.asarray(collided, dtype=bool),
+        "collision": np.asarray(collided, dtype=bool) & ~diverged,
         "fell": fell,
         "reached_goal": reached,
         "timed_out": timed_out,
+        "diverged": diverged,
         "terminated": terminated,
         "truncated": timed_out,
         "goal_distance": np.where(np.isfinite(dist), dist, np.inf),

@@ -38,6 +38,7 @@ from guidedog.envs.world import LIDAR_GEOMGROUP, World, WorldIndex
 # MjData's integration state (mjSTATE_INTEGRATION): mujoco.batch binds these as views of each simulation's state
 MJ_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl", "qfrc_applied",
                    "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata", "plastic")
+DIVERGED_SPEED = 1e3  # |qvel| (m/s or rad/s) beyond anything this world's bodies reach: the physics broke down
 SPAWN_CLEARANCE = 0.8  # metres between a curriculum start and any pedestrian (radius 0.2 + robot + margin)
 
 
@@ -115,6 +116,7 @@ class BatchedSimulator:
         self.start_geodesic = float(self.layout.geodesic_distance(self.layout.start_xy))
         self._route_points = self.layout.centred(self.layout.shortest_path()[:-1])
         self._qpos, self._qvel = self.batch.bind("qpos"), self.batch.bind("qvel")
+        self._time = self.batch.bind("time")
         self._ctrl = self.batch.bind("ctrl")
         self._xpos, self._sensordata = self.batch.bind("xpos"), self.batch.bind("sensordata")
         n, p = self.num_envs, self.world.routes.count
@@ -247,14 +249,25 @@ class BatchedSimulator:
                                                                self._qpos[:, idx.robot_qpos][:, :2],
                                                                self.crowd.yield_distance)
             control[:, :, idx.ped_ctrl.reshape(-1)] = vel.reshape(self.num_envs, 1, -1)
+        time_before = self._time.copy()
         with self._timed("physics rollout"):
             record = self.batch.rollout(self.steps_per_macro, control=control, record=("sensordata",))
         self.steps += 1
-        self._observe(np.arange(self.num_envs), obstacle_contact(record["sensordata"][:, :, idx.contact_rows]))
+        self._observe(np.arange(self.num_envs), obstacle_contact(record["sensordata"][:, :, idx.contact_rows]),
+                      diverged=self._diverged(time_before))
         return self.observation()
 
+    def _diverged(self, time_before: np.ndarray) -> np.ndarray:
+        """Sub-envs whose physics broke down during the macro: a state that is not finite, a speed no body of
+        this world reaches (|qvel| > DIVERGED_SPEED; the trot stays below ~20), or a clock that did not advance
+        by the macro's duration (MuJoCo resets a simulation whose state blew up)."""
+        finite = np.isfinite(self._qpos).all(axis=1) & np.isfinite(self._qvel).all(axis=1)
+        fast = np.abs(np.nan_to_num(self._qvel, nan=np.inf)).max(axis=1) > DIVERGED_SPEED
+        duration = self.steps_per_macro * self.model.opt.timestep
+        return ~finite | fast | ~np.isclose(self._time - time_before, duration, rtol=0, atol=duration * 1e-6)
+
     # ------------------------------------------------------------------ observation
-    def _observe(self, ids: np.ndarray, collided: np.ndarray) -> None:
+    def _observe(self, ids: np.ndarray, collided: np.ndarray, diverged: np.ndarray | None = None) -> None:
         idx = self.index
         with self._timed("forward"):
             self.batch.forward(ids)
@@ -262,7 +275,7 @@ class BatchedSimulator:
         xy, quat = qpos[:, idx.robot_qpos][:, :2], qpos[:, idx.robot_qpos][:, 3:7]
         heading = heading_from_quat(quat)
         upright = upright_from_quat(quat)
-        events = detect_events(xy, upright, collided, self.steps[ids], self.layout.goal_xy, self.events_cfg)
+        events = detect_events(xy, upright, collided, self.steps[ids], self.layout.goal_xy, self.events_cfg, diverged)
         sd = self._sensordata[ids]
         robot = self.world.robot
 
@@ -289,6 +302,11 @@ class BatchedSimulator:
             "truncated": events["truncated"][:, None],
             "reward": self.reward_fn(events, geodesic, self.start_geodesic)[:, None],
         }
+        broken = events["diverged"]
+        if broken.any():  # what a broken simulation shows must not poison a learner: finite numbers, episode over
+            for k, v in values.items():
+                if v.dtype.kind == "f" and k != "geodesic_distance":
+                    v[broken] = np.nan_to_num(v[broken], nan=0.0, posinf=0.0, neginf=0.0)
         if not self._obs:
             self._obs = {k: np.zeros((self.num_envs, *v.shape[1:]), dtype=v.dtype) for k, v in values.items()}
         for k, v in values.items():

@@ -29,16 +29,16 @@ from tensordict import TensorDictBase
 __all__ = ["COLUMNS", "COLUMN_TYPES", "FLOAT_COLUMNS", "INT_COLUMNS", "STR_COLUMNS", "EpisodeRecorder", "RecordsError",
            "as_columns", "read_columns", "read_records", "shortest_route", "spl"]
 
-STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance",
-         "start_distance")
+STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
+         "min_clearance", "start_distance")
 COLUMNS = (
     "algorithm", "layout", "seed", "episode", "frames",
-    "return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "spl", "min_clearance",
-    "start_distance", "epsilon", "lr", "entropy",
+    "return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length", "spl",
+    "min_clearance", "start_distance", "epsilon", "lr", "entropy",
 )  # fmt: skip
 #: The one definition of the columns' types, used by the writer and by every reader of episodes.csv.
 STR_COLUMNS = ("algorithm", "layout")
-INT_COLUMNS = ("seed", "episode", "frames", "steps", "collisions", "fell", "reached_goal", "timed_out")
+INT_COLUMNS = ("seed", "episode", "frames", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged")
 FLOAT_COLUMNS = tuple(name for name in COLUMNS if name not in STR_COLUMNS and name not in INT_COLUMNS)
 COLUMN_TYPES: dict[str, type] = {
     **dict.fromkeys(STR_COLUMNS, str), **dict.fromkeys(INT_COLUMNS, int), **dict.fromkeys(FLOAT_COLUMNS, float),

@@ -18,7 +18,7 @@ from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
 from guidedog.training.envs import EVAL_SEED_OFFSET, build_env
 from guidedog.training.run_folder import RunFolder, RunFolderError
 
-EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length",
+EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
                 "min_clearance", "start_distance")
 
 
@@ -70,6 +70,7 @@ def summarise(results: list[dict], route_length: float) -> dict:
         "collisions": float(arr["collisions"].mean()),
         "fell": float(arr["fell"].mean()),
         "timed_out": float(arr["timed_out"].mean()),
+        "diverged": float(arr["diverged"].mean()),
         "min_clearance": float(arr["min_clearance"].mean()),
     }
 

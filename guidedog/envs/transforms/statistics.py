@@ -21,7 +21,8 @@ class EpisodeStatistics(Transform):
     Writes, float32 ``(*B, 1)``, under ``prefix`` ("episode"): "return" (sum of ``reward_key``: put this
     transform after a reward transform to count the shaped reward, before it to count the env's), "steps",
     "collisions" (count of collision steps), "fell" (count of falls; 0/1 when a fall ends the episode),
-    "reached_goal" and "timed_out" (0/1), "path_length" (sum of |delta gps| in metres) and "min_clearance"
+    "reached_goal", "timed_out" and "diverged" (0/1; "diverged" from ``diverged_key`` when the env has it: the
+    physics broke down and the episode was ended), "path_length" (sum of |delta gps| in metres) and "min_clearance"
     (smallest LiDAR range seen in the episode, the reset observation included) and "start_distance" (the
     geodesic distance to the goal at the episode's start, from ``distance_key``; NaN if the env has none: what
     SPL needs when a curriculum starts episodes away from the fixed start). When ("next", "done") is
@@ -33,7 +34,8 @@ class EpisodeStatistics(Transform):
     each step adds to the pre-step values, and ``_reset`` restarts only the sub-envs in the "_reset" mask.
     """
 
-    STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance",
+    STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
+             "min_clearance",
              "start_distance")
 
     def __init__(
@@ -47,6 +49,7 @@ class EpisodeStatistics(Transform):
         fall_key: NestedKey = "fell",
         goal_key: NestedKey = "reached_goal",
         timed_out_key: NestedKey = "timed_out",
+        diverged_key: NestedKey = "diverged",
         distance_key: NestedKey | None = "geodesic_distance",
         reset_key: NestedKey = "_reset",
     ):
@@ -60,6 +63,7 @@ class EpisodeStatistics(Transform):
         self.reward_key, self.gps_key, self.lidar_key = self.in_keys[:3]
         self.collision_key, self.fall_key, self.goal_key, self.timed_out_key = self.in_keys[3:]
         self.reset_key = reset_key
+        self.diverged_key = diverged_key
         self.distance_key = distance_key
 
     def _initial(self, tensordict_reset: TensorDictBase, shape: torch.Size) -> dict[str, torch.Tensor]:
@@ -97,6 +101,10 @@ class EpisodeStatistics(Transform):
         step_length = torch.where(torch.isfinite(step_length), step_length, torch.zeros_like(step_length))
         clearance = lidar.min(dim=-1, keepdim=True).values.to(torch.float32).reshape(shape)
 
+        diverged = next_tensordict.get(self.diverged_key, None)  # optional: envs without the event never diverge
+        diverged = (torch.zeros(shape, dtype=torch.float32, device=reward.device) if diverged is None
+                    else diverged.reshape(shape).to(torch.float32))
+
         def previous(name, default):
             value = tensordict.get((self.prefix, name), None)
             if value is None:  # a step without prior counters (no reset through this transform): a fresh episode
@@ -110,6 +118,7 @@ class EpisodeStatistics(Transform):
             "fell": previous("fell", 0.0) + flag(self.fall_key),
             "reached_goal": torch.maximum(previous("reached_goal", 0.0), flag(self.goal_key)),
             "timed_out": torch.maximum(previous("timed_out", 0.0), flag(self.timed_out_key)),
+            "diverged": torch.maximum(previous("diverged", 0.0), diverged),
             "path_length": previous("path_length", 0.0) + step_length.reshape(shape),
             "min_clearance": torch.minimum(previous("min_clearance", math.inf), clearance),
             "start_distance": previous("start_distance", math.nan),

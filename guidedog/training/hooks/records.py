@@ -23,6 +23,7 @@ class RecordsHook(Hook):
         self.args = (Path(path), algorithm, layout, seed, route_length)
         self.recorder: EpisodeRecorder | None = None
         self.recent: deque = deque(maxlen=window)
+        self.diverged = 0  # episodes whose physics broke down (ended, their sub-env reset)
 
     def on_start(self, trainer: Trainer) -> None:
         self.recorder = EpisodeRecorder(*self.args)
@@ -32,6 +33,7 @@ class RecordsHook(Hook):
         rows = self.recorder.add_batch(batch, trainer.frames, epsilon=s.get("epsilon"), lr=s.get("lr"),
                                        entropy=s.get("entropy"))
         self.recent.extend(rows)
+        self.diverged += sum(int(r.get("diverged") or 0) for r in rows)
 
     def on_update(self, trainer: Trainer) -> None:
         m = trainer.metrics
@@ -39,6 +41,7 @@ class RecordsHook(Hook):
             m["train/success_rate_100"] = self.success_rate
             m["train/return_100"] = float(np.mean([r["return"] for r in self.recent]))
         m["train/episodes"] = self.recorder.episodes
+        m["train/diverged_episodes"] = self.diverged
 
     @property
     def success_rate(self) -> float:
@@ -49,7 +52,8 @@ class RecordsHook(Hook):
             self.recorder.close()
 
     def state_dict(self) -> dict:
-        return {"recent": list(self.recent)}
+        return {"recent": list(self.recent), "diverged": self.diverged}
 
     def load_state_dict(self, state: dict) -> None:
         self.recent.extend(state.get("recent", []))
+        self.diverged = int(state.get("diverged", 0))
