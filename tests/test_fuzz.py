@@ -10,21 +10,32 @@ Every bug the fuzzing found is kept as an ``@example``.
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import os
+import pickle
 import re
+import struct
 import typing
+import zipfile
 from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
-from hypothesis import HealthCheck, event, example, given, settings
+import pytest
+import torch
+from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 
 from guidedog.algorithms import available, get_algorithm
+from guidedog.cli import main
 from guidedog.config import ConfigError, apply_overrides, parse_overrides
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS
 from guidedog.envs.layout import Layout, LayoutError, builtin_names, resolve_layout
+from guidedog.errors import one_line_errors
+from guidedog.training import train
+from guidedog.training.checkpoint import FORMAT, CheckpointError, load_checkpoint
+from guidedog.training.evaluation import load_run
 
 SCALE = max(1, int(os.environ.get("GUIDEDOG_FUZZ_SCALE", "1")))
 RANDOM = bool(os.environ.get("GUIDEDOG_FUZZ_RANDOM"))
@@ -237,7 +248,9 @@ def test_text_map_files_load_or_raise_layout_error(tmp_path_factory, data):
 
 @fuzz(150)
 @given(st.one_of(st.text(), st.text(min_size=250, max_size=5000), st.sampled_from(
-    ["", ".", "..", "/", "simple ", " simple", "SIMPLE", "simple.txt", "/dev/null", "/proc/self/mem", "~", "\x00"])))
+    ["", ".", "..", "/", "simple ", " simple", "SIMPLE", "simple.txt", "/dev/null", "/proc/self/mem", "~", "\x00",
+     "heldout_static_007", "heldout_dynamic_000", "heldout_static_999", "heldout_nope_001", "heldout_static_7",
+     "heldout_static_007.txt", "heldout_static/heldout_static_007", "../maps/simple"])))
 @example("a" * 5000)  # found: a name longer than the OS allows raised OSError (File name too long)
 def test_layout_names_resolve_or_raise_layout_error(name):
     try:
@@ -365,3 +378,283 @@ def test_command_lines_give_a_config_or_config_error(algorithm, argv):
     seed = parse_overrides(argv).get("seed", "").strip()
     if re.fullmatch(r"[+-]?[0-9][0-9_]*", seed):  # an integer is read exactly, however long
         assert cfg.seed == int(seed.replace("_", ""))
+
+
+# ---------------------------------------------------------------------- end to end: guidedog train ALGO ...
+E2E_FIXED = ["total_frames=64", "num_envs=4", "time_limit=8", "eval_episodes=1", "progress=false", "media=false"]
+E2E_SMALL_BATCHES = {"ppo": ["frames_per_batch=64", "minibatch_size=32"],
+                     "dqn": ["frames_per_batch=64", "learning_starts=32", "batch_size=16", "replay_size=256"],
+                     "q": ["replay_size=256", "batch_size=16"], "hybrid_q": ["replay_size=256", "batch_size=16"]}
+E2E_KEYS = sorted(set(FIELDS) - {"num_workers", "logger", "run_dir", "total_frames", "num_envs", "time_limit",
+                                 "eval_episodes", "progress", "media", "frames_per_batch", "replay_size"})
+E2E_JUNK = ["", "x", "nan", "1e400", "[1]", "[", "none", "🐕", "-1", "0", "1.5", "9" * 30, "a\nb", "[lidar,nope]"]
+
+
+@st.composite
+def e2e_values(draw, key: str) -> str:
+    """Small values (the run stays tiny), often of the field's type, sometimes junk."""
+    f, tp = FIELDS[key]
+    if draw(st.integers(0, 7)) == 0:
+        return draw(st.sampled_from(E2E_JUNK))
+    if key == "algorithm":
+        return draw(st.sampled_from([*ALGORITHMS, "nope"]))
+    if key in ("resume", "layout"):
+        return draw(st.sampled_from(["simple", "dynamic", "x", "/nonexistent", "", "simple.txt"]))
+    if f.metadata.get("choices") or tp is bool or tp is str:
+        return draw(typed_values(key))
+    if tp is int:
+        return str(draw(st.sampled_from([0, 1, 2, 3, 4, 8, -1])))
+    if tp is float:
+        return draw(st.sampled_from(["0", "0.05", "0.5", "1", "2", "1e-3", "-1"]))
+    if typing.get_args(tp)[0] is int:
+        return "[" + ",".join(str(draw(st.integers(1, 8))) for _ in range(draw(st.integers(0, 2)))) + "]"
+    return draw(typed_values(key))
+
+
+@st.composite
+def e2e_command_lines(draw) -> tuple[str, list[str]]:
+    algorithm = draw(st.sampled_from(ALGORITHMS))
+    argv = []
+    for _ in range(draw(st.integers(1, 3))):
+        if draw(st.integers(0, 19)) == 0:
+            argv.append(draw(st.sampled_from(["seed", "=1", "seeds=1", "--seed=1", "-x", "--help"])))
+        else:
+            key = draw(st.sampled_from(E2E_KEYS))
+            argv.append(f"{key}={draw(e2e_values(key))}")
+    return algorithm, argv
+
+
+def known_bug(algorithm: str, argv: list[str]) -> str | None:
+    """Inputs that still crash in a layer these fuzz tests do not own (pinned below as xfail cases)."""
+    try:
+        cfg = apply_overrides(get_algorithm(algorithm).default_config(), argv + E2E_FIXED)
+    except ConfigError:
+        return None
+    if getattr(cfg, "eps_init", 1.0) < getattr(cfg, "eps_end", 0.0):
+        return "eps_init < eps_end"
+    if "\n" in cfg.resume or "\r" in cfg.resume:
+        return "resume with a line break"
+    return None
+
+
+def run_cli(algorithm: str, argv: list[str], run_dir: Path):
+    """``guidedog train``: None when the run finished, else the SystemExit code."""
+    try:
+        main(["train", algorithm, *argv, *E2E_SMALL_BATCHES[algorithm], *E2E_FIXED, f"run_dir={run_dir}"])
+    except SystemExit as e:
+        return e.code
+    return None
+
+
+@fuzz(12, deadline=None)
+@given(e2e_command_lines())
+@example(("q", ["seed=inf"]))  # found: OverflowError traceback (now a ConfigError, exit 1)
+@example(("dqn", ["hidden=[4]", "lr=0.5", "double_dqn=off"]))
+def test_command_lines_train_or_exit_with_one_line_error(tmp_path_factory, case):
+    algorithm, argv = case
+    assume(known_bug(algorithm, argv) is None)
+    run_dir = tmp_path_factory.mktemp("cli") / "run"
+    code = run_cli(algorithm, argv, run_dir)
+    if code is None:
+        assert (run_dir / "summary.json").is_file() and (run_dir / "checkpoints" / "last.pt").is_file()
+        event("trained")
+    elif code == 0:
+        assert any(a in ("-h", "--help", "help") for a in argv)
+        event("help")
+    else:
+        assert isinstance(code, str) and code.startswith("error: ") and one_line(code), repr(code)
+        event("error: ...")
+
+
+KNOWN_BUGS = [  # found by the fuzzing, in files these tests do not own; an XPASS means one was fixed
+    ("q", ["eps_init=0"], "algorithms/q.py: eps_init < eps_end, torchrl RuntimeError 'eps should decrease'"),
+    ("dqn", ["eps_end=2"], "algorithms/dqn.py: eps_init < eps_end, torchrl RuntimeError"),
+    ("hybrid_q", ["eps_init=0"], "algorithms/hybrid_q.py: eps_init < eps_end, torchrl RuntimeError"),
+    ("dqn", ["hidden=[8,-1]"], "algorithms/dqn.py: a negative hidden size, torch RuntimeError"),
+    ("ppo", ["shared=[-1]"], "algorithms/ppo.py: a negative layer size, torch RuntimeError"),
+    ("dqn", ["lr=1e300"], "algorithms/dqn.py: lr beyond float32, Adam RuntimeError 'cannot be converted'"),
+    # these two crashed (NaN policy, Categorical RuntimeError) until non-finite losses skipped the update (fa2eb4e)
+    ("ppo", ["gamma=inf"], "algorithms/ppo.py: non-finite gamma, NaN policy, Categorical RuntimeError"),
+    ("ppo", ["gae_lambda=-inf"], "algorithms/ppo.py: non-finite gae_lambda, NaN policy, RuntimeError"),
+    ("resume", ["resume=a\nb"], "training/run.py, run_folder.py: the message embeds the raw value: two lines"),
+]
+
+
+@pytest.mark.parametrize("algorithm, argv, reason", KNOWN_BUGS, ids=[" ".join(c[1]) for c in KNOWN_BUGS])
+def test_known_bugs_outside_these_files(tmp_path, algorithm, argv, reason):
+    algorithm = "q" if algorithm == "resume" else algorithm
+    try:
+        code = run_cli(algorithm, argv, tmp_path / "run")
+    except Exception as e:  # noqa: BLE001 - the bug: an exception that is not a one-line error
+        pytest.xfail(f"{reason}: {type(e).__name__}")
+    if isinstance(code, str) and not one_line(code):
+        pytest.xfail(f"{reason}: {code!r}")
+    assert code is None or (isinstance(code, str) and code.startswith("error: ")), code
+
+
+# ====================================================================== checkpoints
+TINY = dict(total_frames=64, num_envs=4, time_limit=8, eval_episodes=1, progress=False, media=False)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Real checkpoints of tiny q and dqn runs, and the modules of each algorithm to load them into."""
+    root = tmp_path_factory.mktemp("checkpoints")
+    train("q", run_dir=str(root / "q"), **TINY)
+    train("dqn", run_dir=str(root / "dqn"), frames_per_batch=64, learning_starts=32, batch_size=16, replay_size=256,
+          **TINY)
+    runs = {name: load_run(root / name) for name in ("q", "dqn")}
+    for run in runs.values():
+        run.env.close()
+    path = root / "q" / "checkpoints" / "last.pt"
+    return {"path": path, "bytes": path.read_bytes(), "original": torch.load(path, map_location="cpu",
+                                                                            weights_only=False),
+            "modules": {name: run.parts.modules for name, run in runs.items()}, "root": root}
+
+
+def same(a, b) -> bool:
+    """Deep equality of loaded checkpoint states (tensors, arrays, tensordicts, containers)."""
+    if torch.is_tensor(a) or torch.is_tensor(b):
+        return torch.is_tensor(a) and torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+    if hasattr(a, "keys") and hasattr(b, "keys"):
+        ka, kb = set(a.keys()), set(b.keys())
+        return ka == kb and all(same(a[k], b[k]) for k in ka)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and (a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)))
+
+
+def load_q(path: Path, checkpoints) -> dict:
+    return load_checkpoint(path, modules=checkpoints["modules"]["q"], expect={"algorithm": "q"})
+
+
+def assert_checkpoint_error(path: Path, checkpoints) -> None:
+    with pytest.raises(CheckpointError) as info:
+        load_q(path, checkpoints)
+    assert one_line(str(info.value)), repr(str(info.value))
+
+
+def test_the_real_checkpoint_loads(checkpoints):
+    assert same(load_q(checkpoints["path"], checkpoints), checkpoints["original"])
+
+
+def saved(obj) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return buffer.getvalue()
+
+
+@st.composite
+def loadable_junk(draw) -> bytes:
+    """A readable torch.save archive whose content is not a (whole) guidedog checkpoint."""
+    good = {"format": FORMAT, "meta": {"algorithm": "q", "layout": "simple"}, "counters": {"frames": 64, "episodes": 8},
+            "modules": {"qtable": {"table": torch.zeros(2)}, "explore": {}}, "optimizers": {}, "updater": {},
+            "hooks": {}, "rng": {}}
+    junk = st.one_of(st.none(), st.integers(), st.floats(), st.text(max_size=5), st.lists(st.integers(), max_size=3),
+                     st.just(torch.tensor([float("nan")])), st.just({"table": "x"}), st.just({}), st.just(-1))
+    state = draw(st.one_of(junk, st.just(good)))
+    if state is good:
+        state = {k: dict(v) if isinstance(v, dict) else v for k, v in good.items()}
+        for _ in range(draw(st.integers(1, 3))):
+            where = draw(st.sampled_from(["top", "meta", "counters", "modules", "qtable", "optimizers"]))
+            key = draw(st.sampled_from(sorted(good) + ["frames", "episodes", "algorithm", "qtable", "table", "x"]))
+            target = {"top": state, "meta": state["meta"], "counters": state["counters"],
+                      "modules": state["modules"], "qtable": state["modules"].get("qtable", {}),
+                      "optimizers": state["optimizers"]}[where]
+            if not isinstance(target, dict):
+                continue
+            if draw(st.booleans()):
+                target.pop(key, None)
+            else:
+                target[key] = draw(junk)
+    return saved(state)
+
+
+@fuzz(60)
+@given(st.one_of(st.binary(max_size=4096), st.binary(max_size=512).map(lambda b: b"PK\x03\x04" + b),
+                 st.binary(max_size=512).map(lambda b: b"\x80\x02" + b), loadable_junk()))
+@example(b"")
+@example(b"PK\x05\x06" + b"\x00" * 18)  # an empty zip archive
+@example(pickle.dumps({"format": FORMAT}))  # a pickle, not a torch archive
+@example(saved({"format": FORMAT}))  # found: KeyError 'meta'
+@example(saved({"format": FORMAT, "meta": []}))  # found: AttributeError ('list' object has no attribute 'get')
+@example(saved({"format": FORMAT, "meta": {"algorithm": "q"}}))  # found: KeyError 'modules'
+@example(saved({"format": FORMAT, "meta": {"algorithm": "q"}, "modules": {"qtable": "x", "explore": {}},
+                "optimizers": {}}))  # found: TypeError (Expected state_dict to be dict-like)
+def test_random_bytes_are_a_checkpoint_error(tmp_path_factory, checkpoints, data):
+    path = tmp_path_factory.mktemp("random") / "last.pt"
+    path.write_bytes(data)
+    assert_checkpoint_error(path, checkpoints)
+
+
+@fuzz(60)
+@given(st.data())
+def test_truncated_checkpoints_are_a_checkpoint_error(tmp_path_factory, checkpoints, data):
+    original = checkpoints["bytes"]
+    cut = data.draw(st.one_of(st.integers(0, len(original) - 1), st.integers(len(original) - 200, len(original) - 1),
+                              st.integers(0, 200)))
+    path = tmp_path_factory.mktemp("truncated") / "last.pt"
+    path.write_bytes(original[:cut])
+    assert_checkpoint_error(path, checkpoints)
+
+
+@fuzz(80)
+@given(st.data())
+def test_bit_flipped_checkpoints_are_a_checkpoint_error_or_unchanged(tmp_path_factory, checkpoints, data):
+    """A flipped bit is found (CRC, zip structure, pickle) or lay where nothing reads it (zip padding, a header's
+    time stamp): the file then loads exactly as the original. Never a wrong number, never another exception."""
+    damaged = bytearray(checkpoints["bytes"])
+    n = len(damaged)
+    region = data.draw(st.sampled_from(["anywhere", "head", "tail"]))
+    for _ in range(data.draw(st.integers(1, 3))):
+        i = data.draw({"anywhere": st.integers(0, n - 1), "head": st.integers(0, 4095),
+                       "tail": st.integers(n - 4096, n - 1)}[region])
+        damaged[i] ^= 1 << data.draw(st.integers(0, 7))
+    path = tmp_path_factory.mktemp("flipped") / "last.pt"
+    path.write_bytes(bytes(damaged))
+    try:
+        state = load_q(path, checkpoints)
+    except CheckpointError as e:
+        assert one_line(str(e)), repr(str(e))
+        event("CheckpointError")
+    else:
+        assert same(state, checkpoints["original"])
+        event("harmless flip, loaded unchanged")
+
+
+def test_a_flipped_bit_in_a_tensor_is_found(tmp_path, checkpoints):
+    """Found: torch.load reads no CRC, so a flipped bit in the Q-table loaded silently as a wrong value."""
+    data = bytearray(checkpoints["bytes"])
+    with zipfile.ZipFile(checkpoints["path"]) as archive:
+        info = next(i for i in archive.infolist() if "/data/" in i.filename and i.file_size > 64)
+    name_len, extra_len = struct.unpack("<HH", data[info.header_offset + 26: info.header_offset + 30])
+    data[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x40
+    (tmp_path / "last.pt").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="fails its CRC check"):
+        load_q(tmp_path / "last.pt", checkpoints)
+
+
+def test_a_checkpoint_that_does_not_fit_is_a_one_line_error(tmp_path, checkpoints):
+    """Found: torch's load_state_dict message spans lines ('Error(s) in loading state_dict ...:\n\tsize mismatch')."""
+    state = dict(checkpoints["original"], modules=dict(checkpoints["original"]["modules"]))
+    state["modules"]["qtable"] = {"table": torch.zeros(3, 4)}
+    (tmp_path / "last.pt").write_bytes(saved(state))
+    with pytest.raises(CheckpointError, match="does not fit this model") as info:
+        load_q(tmp_path / "last.pt", checkpoints)
+    assert one_line(str(info.value)), repr(str(info.value))
+
+
+def test_other_algorithms_checkpoints_are_a_checkpoint_error(checkpoints):
+    root, modules = checkpoints["root"], checkpoints["modules"]
+    for ours, theirs in (("q", "dqn"), ("dqn", "q")):
+        for name in ("last", "best"):
+            path = root / theirs / "checkpoints" / f"{name}.pt"
+            with pytest.raises(CheckpointError, match=f"algorithm='{theirs}', not '{ours}'"):
+                load_checkpoint(path, modules=modules[ours], expect={"algorithm": ours})
+            with pytest.raises(CheckpointError, match="lacks modules|does not fit") as info:
+                load_checkpoint(path, modules=modules[ours])  # no expect: the modules do not fit either
+            assert one_line(str(info.value))
+    with pytest.raises(SystemExit, match="^error: checkpoint .*algorithm='q', not 'dqn'"), one_line_errors():
+        load_checkpoint(root / "q", expect={"algorithm": "dqn"})

@@ -9,6 +9,8 @@ not in it yet: a resumed run restarts them from the seed (see docs/architecture.
 from __future__ import annotations
 
 import os
+import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -57,11 +59,20 @@ def load_checkpoint(path: str | Path, *, modules: dict | None = None, optimizers
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {str(path)!r}")
     try:
+        # torch.load does not check the archive's CRCs: a flipped bit in a tensor would load as a wrong number
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+        if damaged is not None:
+            raise ValueError(f"{damaged} fails its CRC check")
         state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - torch raises many types for a damaged file
-        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or not a checkpoint: {e}") from None
+    except Exception as e:  # noqa: BLE001 - zipfile and torch raise many types for a damaged file
+        reason = " ".join(str(e).split())[:300] or type(e).__name__
+        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or not a checkpoint: {reason}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{str(path)!r} is not a guidedog checkpoint (format {FORMAT})")
+    problem = _structure_problem(state)
+    if problem:
+        raise CheckpointError(f"checkpoint {str(path)!r} is damaged: {problem}")
     for key, value in (expect or {}).items():
         if state["meta"].get(key) != value:
             raise CheckpointError(
@@ -70,6 +81,26 @@ def load_checkpoint(path: str | Path, *, modules: dict | None = None, optimizers
     if modules or optimizers:
         restore_state(state, modules or {}, optimizers or {}, path)
     return state
+
+
+def _structure_problem(state: dict) -> str | None:
+    """What is wrong with a loaded checkpoint's layout (as :meth:`Trainer.state_dict` writes it), or None."""
+    for key in ("meta", "counters", "modules", "optimizers", "updater", "hooks", "rng"):
+        if not isinstance(state.get(key), Mapping):
+            return f"{key!r} is {type(state.get(key)).__name__}, not a dict"
+    if "world" in state and state["world"] is not None and not isinstance(state["world"], Mapping):
+        return f"'world' is {type(state['world']).__name__}, not a dict"
+    for key in ("frames", "episodes"):
+        value = state["counters"].get(key)
+        if type(value) is not int or value < 0:
+            return f"counter {key!r} is {value!r}, not a count"
+    for group in ("modules", "optimizers"):
+        for name, sd in state[group].items():
+            if not isinstance(sd, Mapping):
+                return f"{group[:-1]} {name!r} holds a {type(sd).__name__}, not a state dict"
+    if not _finite(state["modules"]):
+        return "a module holds NaN or infinite values"
+    return None
 
 
 def restore_state(state: dict, modules: dict, optimizers: dict, path: str | Path = "checkpoint") -> None:
@@ -83,7 +114,8 @@ def restore_state(state: dict, modules: dict, optimizers: dict, path: str | Path
         for key, opt in optimizers.items():
             if opt is not None and key in state["optimizers"]:
                 opt.load_state_dict(state["optimizers"][key])
-    except (RuntimeError, ValueError, KeyError) as e:
-        raise CheckpointError(f"checkpoint {str(path)!r} does not fit this model (sizes changed?): {e}") from None
+    except (RuntimeError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+        reason = " ".join(str(e).split())[:300]
+        raise CheckpointError(f"checkpoint {str(path)!r} does not fit this model (sizes changed?): {reason}") from None
 
 
