@@ -383,7 +383,7 @@ def test_command_lines_give_a_config_or_config_error(algorithm, argv):
 # ---------------------------------------------------------------------- end to end: guidedog train ALGO ...
 E2E_FIXED = ["total_frames=64", "num_envs=4", "time_limit=8", "eval_episodes=1", "progress=false", "media=false"]
 E2E_SMALL_BATCHES = {"ppo": ["frames_per_batch=64", "minibatch_size=32"],
-                     "dqn": ["frames_per_batch=64", "learning_starts=32", "batch_size=16", "replay_size=256"],
+                     "dqn": ["frames_per_batch=64", "learning_starts=64", "batch_size=16", "replay_size=256"],
                      "q": ["replay_size=256", "batch_size=16"], "hybrid_q": ["replay_size=256", "batch_size=16"]}
 E2E_KEYS = sorted(set(FIELDS) - {"num_workers", "logger", "run_dir", "total_frames", "num_envs", "time_limit",
                                  "eval_episodes", "progress", "media", "frames_per_batch", "replay_size"})
@@ -501,7 +501,7 @@ def checkpoints(tmp_path_factory):
     """Real checkpoints of tiny q and dqn runs, and the modules of each algorithm to load them into."""
     root = tmp_path_factory.mktemp("checkpoints")
     train("q", run_dir=str(root / "q"), **TINY)
-    train("dqn", run_dir=str(root / "dqn"), frames_per_batch=64, learning_starts=32, batch_size=16, replay_size=256,
+    train("dqn", run_dir=str(root / "dqn"), frames_per_batch=64, learning_starts=64, batch_size=16, replay_size=256,
           **TINY)
     runs = {name: load_run(root / name) for name in ("q", "dqn")}
     for run in runs.values():
@@ -513,17 +513,27 @@ def checkpoints(tmp_path_factory):
 
 
 def same(a, b) -> bool:
-    """Deep equality of loaded checkpoint states (tensors, arrays, tensordicts, containers)."""
+    """Deep equality of loaded checkpoint states (tensors, arrays, tensordicts, containers; NaN equals NaN)."""
     if torch.is_tensor(a) or torch.is_tensor(b):
-        return torch.is_tensor(a) and torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
+        if not (torch.is_tensor(a) and torch.is_tensor(b) and a.dtype == b.dtype and a.shape == b.shape):
+            return False
+        return torch.equal(a, b) or (a.is_floating_point() and torch.allclose(a, b, rtol=0, atol=0, equal_nan=True))
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+        if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype):
+            return False
+        return np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
     if hasattr(a, "keys") and hasattr(b, "keys"):
         ka, kb = set(a.keys()), set(b.keys())
         return ka == kb and all(same(a[k], b[k]) for k in ka)
     if isinstance(a, list | tuple) and isinstance(b, list | tuple):
         return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
-    return type(a) is type(b) and (a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)))
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    if type(a).__eq__ is object.__eq__:  # compared by identity (a generator, ...): compare what it holds
+        return pickle.dumps(a) == pickle.dumps(b)
+    return bool(a == b)
 
 
 def load_q(path: Path, checkpoints) -> dict:
@@ -560,9 +570,9 @@ def loadable_junk(draw) -> bytes:
         for _ in range(draw(st.integers(1, 3))):
             where = draw(st.sampled_from(["top", "meta", "counters", "modules", "qtable", "optimizers"]))
             key = draw(st.sampled_from(sorted(good) + ["frames", "episodes", "algorithm", "qtable", "table", "x"]))
-            target = {"top": state, "meta": state["meta"], "counters": state["counters"],
-                      "modules": state["modules"], "qtable": state["modules"].get("qtable", {}),
-                      "optimizers": state["optimizers"]}[where]
+            target = state if where == "top" else state.get(where)
+            if where == "qtable":
+                target = state.get("modules", {}).get("qtable") if isinstance(state.get("modules"), dict) else None
             if not isinstance(target, dict):
                 continue
             if draw(st.booleans()):
