@@ -237,7 +237,7 @@ def test_gymnasium_adapter_passes_the_checker():
     obs2, _ = env.reset(seed=0)
     assert np.array_equal(obs, obs2) and obs.shape == env.observation_space.shape
     obs, reward, terminated, truncated, info = env.step(int(Macro.FORWARD))
-    assert set(info["events"]) == {"collision", "fell", "reached_goal", "timed_out"}
+    assert set(info["events"]) == {"collision", "fell", "reached_goal", "timed_out", "diverged"}
     with pytest.raises(ValueError, match="Discrete"):
         env.unwrapped.step(5)
     no_gps = gym.make("GuideDog/Simple-v0", observation_keys=("heading", "goal_vector", "lidar"))

@@ -37,7 +37,7 @@ from guidedog.logging import (
     to_jsonable,
 )
 
-EVENTS = ("collision", "fell", "reached_goal", "timed_out")  # the world's event keys: see the first test
+EVENTS = ("collision", "fell", "reached_goal", "timed_out", "diverged")  # the world's event keys: see the first test
 STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "path_length", "min_clearance")
 
 

@@ -19,7 +19,6 @@ from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import GridDiscretisation
 from guidedog.modules import BoundedResidual, HybridQ, QTable, SelectFeatures, distance_prior, make_residual
 from guidedog.objectives import HybridQLoss, TabularQLoss
-from guidedog.training import train_from_cli
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 def batch(states, actions, rewards, next_states, terminated, obs_size=OBS, seed=0):
@@ -292,12 +291,11 @@ def load_recipe(name):
 @pytest.mark.parametrize("overrides", [[], ["layout=simple"]])
 def test_recipe_runs_end_to_end(overrides, tmp_path):
     recipe = load_recipe("hybrid_q_dynamic")
-    assert recipe.defaults.algorithm == "hybrid_q"
-    summary = train_from_cli(recipe.defaults, ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false",
-                                               "media=false", "total_frames=200", "residual_starts=0",
-                                               f"run_dir={tmp_path}", *overrides])
-    assert summary["frames"] >= 200
-    assert summary["layout"] == (overrides[0].split("=")[1] if overrides else recipe.defaults.layout)
+    summary = recipe.main(["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "media=false",
+                           "total_frames=200", "residual_starts=0", f"run_dir={tmp_path}", *overrides]
+                          ).hook_named("summary").summary
+    assert summary["frames"] >= 200 and summary["algorithm"] == "hybrid_q"
+    assert summary["layout"] == (overrides[0].split("=")[1] if overrides else "dynamic")
     for item in ("config.json", "episodes.csv", "evaluations.csv", "summary.json", "checkpoints/last.pt"):
         assert (tmp_path / item).exists(), item
     state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)

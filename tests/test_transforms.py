@@ -25,7 +25,7 @@ from guidedog.envs.transforms import (
 )
 
 EVENTS = EVENT_KEYS
-assert EVENTS == ("collision", "fell", "reached_goal", "timed_out")
+assert EVENTS == ("collision", "fell", "reached_goal", "timed_out", "diverged")
 
 
 @pytest.fixture(scope="module")

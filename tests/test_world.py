@@ -49,7 +49,7 @@ def test_specs_and_observation_keys():
     for key in ("lidar", "gps", "heading", "gyro", "accelerometer", "upright", "velocity", "goal_vector", "touch",
                 *EVENT_KEYS):
         assert key in obs and np.all(np.isfinite(obs[key])), key
-    assert EVENT_KEYS == ("collision", "fell", "reached_goal", "timed_out") and "timeout" not in obs
+    assert EVENT_KEYS == ("collision", "fell", "reached_goal", "timed_out", "diverged") and "timeout" not in obs
     assert obs["lidar"].shape == (36,)
     assert "egocentric_camera" not in obs  # off by default
     assert obs["upright"][0] > 0.95
