@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from guidedog.algorithms import get_algorithm
 from guidedog.logging import read_records
-from guidedog.training import Hook, train
+from guidedog.training import Hook, train, train_from_cli
 from guidedog.training.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,3 +72,24 @@ def test_a_nan_loss_skips_the_update_and_never_reaches_the_weights(algo, tmp_pat
             assert not torch.is_tensor(value) or not value.is_floating_point() or torch.isfinite(value).all()
     logged = (tmp_path / "metrics" / "scalars" / "train" / "skipped_updates.csv").read_text().splitlines()
     assert float(logged[-1].split(",")[-1]) == skipped
+
+
+def test_a_full_disk_at_checkpoint_time_is_a_clear_error_and_the_last_checkpoint_stays(tmp_path, monkeypatch):
+    train("q", layout="simple", total_frames=64, num_envs=4, time_limit=8, eval_episodes=1, progress=False,
+          media=False, run_dir=str(tmp_path))
+    before = (tmp_path / "checkpoints" / "last.pt").read_bytes()
+
+    def no_space(obj, f, *args, **kwargs):
+        with open(f, "wb") as out:
+            out.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", no_space)
+    with pytest.raises(SystemExit, match=r"error: cannot write checkpoint .*No space left on device.*the previous "
+                                         r"one is intact"):
+        train_from_cli(get_algorithm("q").default_config(), [f"resume={tmp_path}", "total_frames=128",
+                                                             "eval_every=32"])
+    assert (tmp_path / "checkpoints" / "last.pt").read_bytes() == before
+    assert not list((tmp_path / "checkpoints").glob("*.tmp"))
+    monkeypatch.undo()
+    assert load_checkpoint(tmp_path)["counters"]["frames"] == 64

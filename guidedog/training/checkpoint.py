@@ -32,16 +32,21 @@ def _finite(state_dicts: dict) -> bool:
 
 def save_checkpoint(path: str | Path, state: dict) -> None:
     """Write ``state`` to ``path`` atomically: a crash mid-write never leaves a half-written checkpoint, and
-    weights that are not finite are never written (the previous checkpoint stays)."""
+    weights that are not finite are never written; a write that fails (full disk, unwritable folder) is a
+    :class:`CheckpointError` and the previous checkpoint stays."""
     path = Path(path)
     if not _finite(state.get("modules", {})):
         raise CheckpointError(f"refusing to write {str(path)!r}: a module holds NaN or infinite values")
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"format": FORMAT, **state}, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"format": FORMAT, **state}, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # a full disk, an unwritable folder (torch wraps some as RuntimeError)
+        tmp.unlink(missing_ok=True)
+        raise CheckpointError(f"cannot write checkpoint {str(path)!r} ({e}); the previous one is intact") from None
 
 
 def checkpoint_path(path: str | Path, name: str = "last") -> Path:
