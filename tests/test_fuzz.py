@@ -16,6 +16,7 @@ import os
 import pickle
 import re
 import struct
+import time
 import typing
 import zipfile
 from datetime import timedelta
@@ -26,6 +27,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
+from hypothesis.control import currently_in_test_context
 
 from guidedog.algorithms import available, get_algorithm
 from guidedog.cli import main
@@ -185,16 +187,21 @@ def check_layout(layout: Layout, shape) -> None:
     assert again.pedestrians == layout.pedestrians
 
 
+def note_event(name: str) -> None:
+    if currently_in_test_context():
+        event(name)
+
+
 def load_or_layout_error(text: str, shape=None) -> Layout | None:
     kwargs = {} if shape is None else {"shape": shape}
     try:
         layout = Layout.from_text(text, **kwargs)
     except LayoutError as e:
         assert one_line(str(e)), repr(str(e))
-        event("LayoutError")
+        note_event("LayoutError")
         return None
     check_layout(layout, shape or (20, 20))
-    event("loaded")
+    note_event("loaded")
     return layout
 
 
@@ -221,11 +228,22 @@ def test_random_text_loads_or_raises_layout_error(text):
     load_or_layout_error(text)
 
 
-@fuzz(5, deadline=10.0)
-@given(st.integers(1, 5).map(lambda n: ".".join(["S", "G"]) * (10 ** n)))
-def test_huge_text_is_rejected_quickly(text):
+HUGE_TEXTS = {  # each must be rejected (or loaded) in well under the deadline
+    "one long line": lambda: "S.G" * 100_000,
+    "a million newlines": lambda: "\n" * 1_000_000,
+    "ten thousand rows": lambda: ("." * 20 + "\n") * 10_000,
+    "a very wide map": lambda: ("." * 100_000 + "\n") * 20,
+    "2000 pedestrian lines": lambda: BUILTIN_TEXT["simple"] + "pedestrian 1: 1,1 1,2\n" * 2000,
+    "a 100k-waypoint route": lambda: BUILTIN_TEXT["simple"] + "pedestrian 1: " + "1,1 1,2 " * 50_000 + "\n",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(HUGE_TEXTS))
+def test_huge_text_is_handled_quickly(kind):
+    text = HUGE_TEXTS[kind]()
+    start = time.perf_counter()
     load_or_layout_error(text)
-    load_or_layout_error((("#" * 20 + "\n") * 20 + "pedestrian 1: 1,1 1,2\n") * 2000)
+    assert time.perf_counter() - start < 10.0
 
 
 @fuzz(120)
@@ -280,8 +298,9 @@ def override_values(draw) -> str:
         st.sampled_from(NUMBERS), st.sampled_from(WORDS),
         st.integers(-(10**25), 10**25).map(str),
         st.floats(allow_nan=True, allow_infinity=True).map(repr),
-        st.lists(st.one_of(st.sampled_from(NUMBERS + WORDS), st.integers(-5, 300).map(str)), max_size=4).map(
-            lambda items: draw(st.sampled_from(["[{}]", "({})", "{}", "[{}", "{}]"])).format(",".join(items))),
+        st.tuples(st.sampled_from(["[{}]", "({})", "{}", "[{}", "{}]"]),
+                  st.lists(st.one_of(st.sampled_from(NUMBERS + WORDS), st.integers(-5, 300).map(str)), max_size=4)).map(
+            lambda form_items: form_items[0].format(",".join(form_items[1]))),
         st.text(max_size=20),
     ))
 
@@ -466,7 +485,7 @@ def test_command_lines_train_or_exit_with_one_line_error(tmp_path_factory, case)
         event("error: ...")
 
 
-KNOWN_BUGS = [  # found by the fuzzing, in files these tests do not own; an XPASS means one was fixed
+KNOWN_BUGS = [  # found by the fuzzing in files these tests do not own: xfail while a bug stands, pass once fixed
     ("q", ["eps_init=0"], "algorithms/q.py: eps_init < eps_end, torchrl RuntimeError 'eps should decrease'"),
     ("dqn", ["eps_end=2"], "algorithms/dqn.py: eps_init < eps_end, torchrl RuntimeError"),
     ("hybrid_q", ["eps_init=0"], "algorithms/hybrid_q.py: eps_init < eps_end, torchrl RuntimeError"),
@@ -476,13 +495,12 @@ KNOWN_BUGS = [  # found by the fuzzing, in files these tests do not own; an XPAS
     # these two crashed (NaN policy, Categorical RuntimeError) until non-finite losses skipped the update (fa2eb4e)
     ("ppo", ["gamma=inf"], "algorithms/ppo.py: non-finite gamma, NaN policy, Categorical RuntimeError"),
     ("ppo", ["gae_lambda=-inf"], "algorithms/ppo.py: non-finite gae_lambda, NaN policy, RuntimeError"),
-    ("resume", ["resume=a\nb"], "training/run.py, run_folder.py: the message embeds the raw value: two lines"),
+    ("q", ["resume=a\nb"], "training/run.py, run_folder.py: the message embeds the raw value: two lines"),
 ]
 
 
 @pytest.mark.parametrize("algorithm, argv, reason", KNOWN_BUGS, ids=[" ".join(c[1]) for c in KNOWN_BUGS])
 def test_known_bugs_outside_these_files(tmp_path, algorithm, argv, reason):
-    algorithm = "q" if algorithm == "resume" else algorithm
     try:
         code = run_cli(algorithm, argv, tmp_path / "run")
     except Exception as e:  # noqa: BLE001 - the bug: an exception that is not a one-line error
