@@ -51,3 +51,14 @@ def as_float32(value: torch.Tensor) -> torch.Tensor:
     reward and record stays bit for bit what it was. Their own maths is unchanged (float64 where it was).
     """
     return value.to(torch.float32) if value.is_floating_point() else value
+
+
+class DerivedObservation(Transform):
+    """A transform that writes new observation keys computed from others (``_call``), at every step, at reset
+    (``Transform._reset`` does not call ``_call``) and offline on stored data (``forward``)."""
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)

@@ -9,15 +9,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
-from torchrl.envs.transforms import Transform
 
 from guidedog.envs.layout import Layout
-from guidedog.envs.transforms._common import as_float32, require
+from guidedog.envs.transforms._common import DerivedObservation, as_float32, require
 
 __all__ = ["GridDiscretisation"]
 
 
-class GridDiscretisation(Transform):
+class GridDiscretisation(DerivedObservation):
     """Position + heading -> grid cell, heading bin and one flat discrete state, for tabular Q-learning.
 
     Writes "cell" ``(*B, 2)`` int64 (row, col) with the convention of :meth:`Layout.world_to_cell` (x right =
@@ -121,14 +120,6 @@ class GridDiscretisation(Transform):
         next_tensordict.set(bin_key, heading_bin)
         next_tensordict.set(state_key, self.encode(cell, heading_bin))
         return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # Transform._reset does not call _call: the reset observation needs its state too.
-        return self._call(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Offline use (e.g. in a replay buffer): discretise the entries of ``tensordict`` itself."""
-        return self._call(tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for key in self.in_keys:

@@ -8,16 +8,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import Transform
 
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, pack_observation, resolve_scales
 from guidedog.envs.lidar import LidarConfig
-from guidedog.envs.transforms._common import require
+from guidedog.envs.transforms._common import DerivedObservation, require
 
 __all__ = ["FlatObservation"]
 
 
-class FlatObservation(Transform):
+class FlatObservation(DerivedObservation):
     """``out_key`` = the float32 ``(*B, size)`` concatenation of ``key * scale`` for each of ``keys``, in order.
 
     ``keys`` default to the thesis's observation (:data:`~guidedog.envs.flat.DEFAULT_OBSERVATION_KEYS`: gps,
@@ -71,14 +70,6 @@ class FlatObservation(Transform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         next_tensordict.set(self.out_key, self.pack(next_tensordict))
         return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # Transform._reset does not call _call: the reset observation needs its vector too.
-        return self._call(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Offline use (e.g. on stored data): pack the entries of ``tensordict`` itself."""
-        return self._call(tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape
