@@ -24,17 +24,18 @@ class ConfigError(ValueError):
 
 
 def option(default, help: str = "", *, choices: tuple | None = None, minimum: float | None = None,  # noqa: A002
-           **kwargs):
-    """A dataclass field with a help text shown by ``--help``; ``choices`` and ``minimum`` are checked whenever
-    a config is made (so a bad value is a :class:`ConfigError` naming the key, before anything runs)."""
-    metadata = {"help": help, "choices": choices, "minimum": minimum}
+           maximum: float | None = None, **kwargs):
+    """A dataclass field with a help text shown by ``--help``; ``choices``, ``minimum`` and ``maximum`` (of a
+    number, or of every number in a list) are checked whenever a config is made, so a bad value is a
+    :class:`ConfigError` naming the key, before anything runs."""
+    metadata = {"help": help, "choices": choices, "minimum": minimum, "maximum": maximum}
     if isinstance(default, list | dict | set):
         return field(default_factory=lambda: type(default)(default), metadata=metadata, **kwargs)
     return field(default=default, metadata=metadata, **kwargs)
 
 
 class Validated:
-    """Checks every field's ``choices`` and ``minimum`` (see :func:`option`) after ``__init__``."""
+    """Checks every field's ``choices``, ``minimum`` and ``maximum`` (see :func:`option`) after ``__init__``."""
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -45,8 +46,13 @@ class Validated:
                 hint = f"; did you mean {close[0]}?" if close else ""
                 raise ConfigError(f"config key {f.name!r}: expected one of {' | '.join(map(str, choices))}, "
                                   f"got {value!r}{hint}")
-            if minimum is not None and isinstance(value, int | float) and not value >= minimum:
-                raise ConfigError(f"config key {f.name!r}: must be >= {minimum}, got {value!r}")
+            numbers = list(value) if isinstance(value, list | tuple) else [value]
+            for number in (v for v in numbers if isinstance(v, int | float) and not isinstance(v, bool)):
+                if minimum is not None and not number >= minimum:
+                    raise ConfigError(f"config key {f.name!r}: must be >= {minimum}, got {value!r}")
+                maximum = f.metadata.get("maximum")
+                if maximum is not None and not number <= maximum:
+                    raise ConfigError(f"config key {f.name!r}: must be <= {maximum}, got {value!r}")
 
 
 LOGGER_KINDS = ("csv", "tensorboard", "wandb")
@@ -59,7 +65,7 @@ class RunConfig(Validated):
 
     algorithm: str = option("", "registered algorithm name (set by the recipe)")
     layout: str = option("simple", "built-in layout name or path to a text map")
-    seed: int = option(0, "seeds the env streams (sub-env i: seed + i) and torch")
+    seed: int = option(0, "seeds the env streams (sub-env i: seed + i) and torch", minimum=0, maximum=2**32 - 1)
     total_frames: int = option(200_000, "macro-steps to train for (all envs together)", minimum=1)
     max_episodes: int = option(0, "also stop after this many training episodes (0: no episode budget)", minimum=0)
     num_envs: int = option(32, "robots stepped together in one batched env", minimum=1)

@@ -19,4 +19,5 @@ def one_line_errors():
         if os.environ.get("GUIDEDOG_DEBUG"):
             raise
         message = e.args[0] if isinstance(e, KeyError) and e.args else e
-        raise SystemExit(f"error: {message}") from None
+        one_line = " ".join(str(message).split())  # a value with a line break in it stays on one line
+        raise SystemExit(f"error: {one_line}") from None

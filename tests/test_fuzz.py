@@ -485,7 +485,7 @@ def test_command_lines_train_or_exit_with_one_line_error(tmp_path_factory, case)
         event("error: ...")
 
 
-KNOWN_BUGS = [  # found by the fuzzing in files these tests do not own: xfail while a bug stands, pass once fixed
+FOUND_BUGS = [  # found by the fuzzing outside layout/config/checkpoint, since fixed: each must stay a one-line error
     ("q", ["eps_init=0"], "algorithms/q.py: eps_init < eps_end, torchrl RuntimeError 'eps should decrease'"),
     ("dqn", ["eps_end=2"], "algorithms/dqn.py: eps_init < eps_end, torchrl RuntimeError"),
     ("hybrid_q", ["eps_init=0"], "algorithms/hybrid_q.py: eps_init < eps_end, torchrl RuntimeError"),
@@ -496,18 +496,15 @@ KNOWN_BUGS = [  # found by the fuzzing in files these tests do not own: xfail wh
     ("ppo", ["gamma=inf"], "algorithms/ppo.py: non-finite gamma, NaN policy, Categorical RuntimeError"),
     ("ppo", ["gae_lambda=-inf"], "algorithms/ppo.py: non-finite gae_lambda, NaN policy, RuntimeError"),
     ("q", ["resume=a\nb"], "training/run.py, run_folder.py: the message embeds the raw value: two lines"),
+    ("q", ["algorithm=dqn"], "training/run.py: trained q but recorded dqn as the run's algorithm"),
+    ("q", ["seed=" + "9" * 40], "config.py: a seed beyond 64 bits overflowed inside numpy"),
 ]
 
 
-@pytest.mark.parametrize("algorithm, argv, reason", KNOWN_BUGS, ids=[" ".join(c[1]) for c in KNOWN_BUGS])
-def test_known_bugs_outside_these_files(tmp_path, algorithm, argv, reason):
-    try:
-        code = run_cli(algorithm, argv, tmp_path / "run")
-    except Exception as e:  # noqa: BLE001 - the bug: an exception that is not a one-line error
-        pytest.xfail(f"{reason}: {type(e).__name__}")
-    if isinstance(code, str) and not one_line(code):
-        pytest.xfail(f"{reason}: {code!r}")
-    assert code is None or (isinstance(code, str) and code.startswith("error: ")), code
+@pytest.mark.parametrize("algorithm, argv, reason", FOUND_BUGS, ids=[" ".join(c[1]) for c in FOUND_BUGS])
+def test_bugs_the_fuzzing_found_stay_fixed(tmp_path, algorithm, argv, reason):
+    code = run_cli(algorithm, argv, tmp_path / "run")
+    assert code is None or (isinstance(code, str) and code.startswith("error: ") and one_line(code)), (reason, code)
 
 
 # ====================================================================== checkpoints

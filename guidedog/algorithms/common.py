@@ -83,3 +83,9 @@ def linear(start: float, end: float, frames: int, horizon: int) -> float:
         return end
     t = min(max(frames / horizon, 0.0), 1.0)
     return start + t * (end - start)
+
+
+def check_epsilon(cfg) -> None:
+    """Epsilon-greedy anneals downwards (TorchRL's EGreedyModule refuses otherwise): a config error, not a crash."""
+    if cfg.eps_init < cfg.eps_end:
+        raise ConfigError(f"config keys eps_init={cfg.eps_init} < eps_end={cfg.eps_end}: epsilon anneals downwards")

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from guidedog.algorithms.common import NavigationConfig, env_transforms
+from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_transforms
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
@@ -30,20 +30,25 @@ class DQNConfig(NavigationConfig):
     curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")
     eval_every: int = option(25_000, "frames between greedy evaluations (the best one is kept in best.pt)",
                              minimum=0)
-    gamma: float = option(0.99, "discount")
-    lr: float = option(5e-4, "Adam learning rate")
-    hidden: tuple[int, ...] = option((256, 256), "Q-network hidden sizes; the thesis-sized net is (256, 512, 256)")
+    gamma: float = option(0.99, "discount", minimum=0, maximum=1)
+    lr: float = option(5e-4, "Adam learning rate", minimum=0, maximum=1)
+    hidden: tuple[int, ...] = option((256, 256), "Q-network hidden sizes; the thesis-sized net is (256, 512, 256)",
+                                     minimum=1)
     replay_size: int = option(200_000, "replay buffer capacity (transitions)")
     batch_size: int = option(256, "replay minibatch")
     frames_per_batch: int = option(64, "frames collected between updates (all envs together)")
     updates_per_batch: int = option(4, "gradient steps per collected batch")
     learning_starts: int = option(5_000, "random-action frames before learning")
     target_update: int = option(2_000, "frames between hard target-network updates")
-    eps_init: float = option(1.0, "epsilon at frame 0")
-    eps_end: float = option(0.05, "epsilon after eps_frames")
+    eps_init: float = option(1.0, "epsilon at frame 0", minimum=0, maximum=1)
+    eps_end: float = option(0.05, "epsilon after eps_frames", minimum=0, maximum=1)
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
     loss: str = option("huber", "huber | mse", choices=("huber", "mse"))
     double_dqn: bool = option(True, "double DQN target")
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_epsilon(self)
 
 
 def transforms(cfg: DQNConfig, layout) -> list:

@@ -33,7 +33,8 @@ class HybridQConfig(QConfig):
     init: float = option(0.0, "initial table value (added to the A* prior when astar_init)")
     astar_init: bool = option(False, "initialise the table with -astar_scale * A* distance (m) of the state's cell")
     astar_scale: float = option(1.0, "A* prior per metre of geodesic distance to the goal")
-    hidden: tuple[int, ...] = option((64, 64), "residual MLP hidden sizes (its last layer starts at zero)")
+    hidden: tuple[int, ...] = option((64, 64), "residual MLP hidden sizes (its last layer starts at zero)",
+                                      minimum=1)
     residual_starts: int = option(60_000, "frames before the residual learns (until then: tabular q exactly, so "
                                           "the network, which generalises, cannot steer early exploration)")
     residual_bound: float = option(1.0, "the residual is bound * tanh(mlp / bound), so the table carries the "
@@ -48,7 +49,7 @@ class HybridQConfig(QConfig):
     residual_inputs: str = option("local", "what the residual reads: local (LiDAR, velocity, gyro, upright, "
                                            "collision bit) | all (also GPS, heading, goal vector)",
                                 choices=("local", "all"))
-    lr: float = option(5e-4, "Adam learning rate of the residual")
+    lr: float = option(5e-4, "Adam learning rate of the residual", minimum=0, maximum=1)
     loss: str = option("huber", "residual loss: huber | mse", choices=("huber", "mse"))
     target_tau: float = option(0.005, "Polyak rate of the residual's target copy per update (0: bootstrap from the "
                                       "online residual)")

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import EGreedyModule, QValueModule
 
-from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
+from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_transforms, linear
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
@@ -31,12 +31,12 @@ class QConfig(NavigationConfig):
     curriculum_frames: int = option(120_000, "frames over which the start curriculum anneals")
     eval_every: int = option(10_000, "frames between greedy evaluations (the best one is kept in best.pt)",
                              minimum=0)
-    gamma: float = option(0.99, "discount")
+    gamma: float = option(0.99, "discount", minimum=0, maximum=1)
     alpha: float = option(0.2, "Q-table step size at frame 0")
     alpha_end: float = option(0.02, "step size after alpha_frames")
     alpha_frames: int = option(100_000, "frames over which alpha anneals linearly")
-    eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0")
-    eps_end: float = option(0.05, "epsilon after eps_frames")
+    eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0", minimum=0, maximum=1)
+    eps_end: float = option(0.05, "epsilon after eps_frames", minimum=0, maximum=1)
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
     heading_bins: int = option(16, "heading bins of the grid state (16: every turn macro, 27 deg, changes bin)")
     grid_subdivisions: int = option(1, "grid-state cells per maze cell, per side (2: 0.25 m cells)")
@@ -45,6 +45,10 @@ class QConfig(NavigationConfig):
                                        "else replay capacity: the same update also on replayed transitions")
     batch_size: int = option(1024, "replayed transitions per update (replay_size > 0)")
     updates_per_batch: int = option(4, "replayed updates per collected batch (replay_size > 0)")
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_epsilon(self)
 
 
 def transforms(cfg: QConfig, layout) -> list:

@@ -1,9 +1,10 @@
 """Checkpoints: what a run's future depends on, written atomically, read back with errors that name the file.
 
 A checkpoint is one ``torch.save`` dict: ``format``, ``meta`` (algorithm, layout), ``counters`` (frames,
-episodes), ``modules`` and ``optimizers`` (state dicts), ``updater`` and ``hooks`` (their own state: the best
-evaluation, the next evaluation's frame, ...) and ``rng`` (torch, python, numpy). The env's random streams are
-not in it yet: a resumed run restarts them from the seed (see docs/architecture.md).
+episodes), ``modules`` and ``optimizers`` (state dicts), ``updater`` (replay buffer, target counter, ...) and
+``hooks`` (their own state: the best evaluation, the next evaluation's frame, ...), ``rng`` (torch, python,
+numpy) and ``world`` (every sub-env's physics, pedestrians and random streams, and the collector's carried
+tensordict). docs/reliability.md lists it all and what resume guarantees.
 """
 
 from __future__ import annotations

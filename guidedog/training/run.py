@@ -48,6 +48,9 @@ def default_run_dir(cfg) -> Path:
 def resolve_config(algorithm: Algorithm, base, overrides: dict):
     """``base`` with ``overrides`` for a new run; for ``resume=FOLDER`` the folder's saved config with only the
     budget keys of ``overrides`` applied (any other override that differs from the saved run is an error)."""
+    if overrides.get("algorithm", algorithm.name) != algorithm.name:
+        raise ConfigError(f"config key 'algorithm': this run trains {algorithm.name!r}, not "
+                          f"{overrides['algorithm']!r} (pick the algorithm by its recipe or `guidedog train ALGO`)")
     cfg = apply_overrides(base, overrides)
     if cfg.algorithm != algorithm.name:
         cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
