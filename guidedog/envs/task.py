@@ -183,7 +183,7 @@ class Navigate(composer.Task):
         robot_xy = data.qpos[idx.robot_qpos][None, :2]
         vel, self._ped_targets = self._world.routes.commands(pos, self._ped_targets, self._ped_speeds,
                                                              self._gait.macro_duration, robot_xy,
-                                                             self._crowd.yield_distance)
+                                                             crowd=self._crowd)
         data.ctrl[idx.ped_ctrl] = vel[0]
 
     def before_step(self, physics, action, random_state):
