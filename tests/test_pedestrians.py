@@ -109,8 +109,6 @@ def test_the_option_defaults_to_stop_and_flows_through_load_and_make_env():
         routes.commands(pos, tgt, spd, 0.3, pos[:, 0], 1.0, crowd=SIDESTEP)
 
 
-@pytest.mark.xfail(strict=True, reason="simulator.py still calls the controller with yield_distance only; pass "
-                                       "crowd=self.crowd there (and drop this mark)")
 def test_the_batched_world_sidesteps_like_load_step_for_step():
     env = ge.load("dynamic", seed=5, pedestrian_avoidance="sidestep")
     sim = BatchedSimulator("dynamic", num_envs=1, seed=5, pedestrian_avoidance="sidestep")

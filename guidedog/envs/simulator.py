@@ -247,7 +247,7 @@ class BatchedSimulator:
             vel, self.ped_targets = self.world.routes.commands(positions, self.ped_targets, self.ped_speeds,
                                                                self.gait.macro_duration,
                                                                self._qpos[:, idx.robot_qpos][:, :2],
-                                                               self.crowd.yield_distance)
+                                                               crowd=self.crowd)
             control[:, :, idx.ped_ctrl.reshape(-1)] = vel.reshape(self.num_envs, 1, -1)
         time_before = self._time.copy()
         with self._timed("physics rollout"):
