@@ -329,3 +329,18 @@ def test_a_run_stopped_halfway_and_resumed_equals_the_unbroken_run(algo, tmp_pat
         for key, value in weights.items():
             if torch.is_tensor(value):
                 assert torch.equal(value, split["modules"][module][key]), (module, key)
+
+
+def test_world_options_of_the_config_reach_the_training_and_evaluation_envs(tmp_path):
+    seen = {}
+
+    class Look(Hook):
+        def on_start(self, trainer):
+            seen["train"] = trainer.env.base_env.sim.crowd.pedestrian_avoidance
+            seen["eval"] = trainer.hook_named("evaluation").env.base_env.sim.crowd.pedestrian_avoidance
+
+    train("q", layout="dynamic", total_frames=16, num_envs=4, time_limit=8, eval_episodes=1, progress=False,
+          media=False, run_dir=str(tmp_path), pedestrian_avoidance="sidestep", hooks=[Look()])
+    assert seen == {"train": "sidestep", "eval": "sidestep"}
+    with pytest.raises(ConfigError, match="expected one of stop | sidestep"):
+        train("q", pedestrian_avoidance="dodge")

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from guidedog.config import ConfigError, RunConfig, option
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, resolve_scales
+from guidedog.envs.pedestrians import AVOIDANCE_MODES
 from guidedog.envs.transforms import (
     EpisodeStatistics,
     FlatObservation,
@@ -35,6 +36,9 @@ class NavigationConfig(RunConfig):
     curriculum_cells: str = option("route", "where a curriculum start lies: route (a cell of the A* route) | free "
                                             "(any free cell that reaches the goal, so side passages too)",
                                    choices=("route", "free"))
+    pedestrian_avoidance: str = option("stop", "how pedestrians give way to the dog: stop (the thesis's dynamic "
+                                               "world) | sidestep (step aside in a corridor)",
+                                       choices=AVOIDANCE_MODES)
 
     def __post_init__(self):
         super().__post_init__()

@@ -13,14 +13,14 @@ CURRICULUM_CELLS = {"route": "route", "free": "band"}  # "band" with the default
 
 def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     """``make_env`` options of a run's env: curriculum starts (training only, at the schedule's frame-0
-    probability, on the cells ``curriculum_cells`` names) and ``train_time_limit`` for training episodes
-    (evaluation episodes always get the full ``time_limit``)."""
+    probability, on the cells ``curriculum_cells`` names), ``train_time_limit`` for training episodes
+    (evaluation episodes always get the full ``time_limit``) and how pedestrians give way."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
     reset = ({"mode": CURRICULUM_CELLS[cfg.curriculum_cells], "probability": curriculum_probability(cfg, 0)}
              if curriculum else None)
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
-    return {"time_limit": time_limit, "reset": reset}
+    return {"time_limit": time_limit, "reset": reset, "pedestrian_avoidance": cfg.pedestrian_avoidance}
 
 
 def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
