@@ -3,9 +3,10 @@
     python benchmarks/soak.py [--frames 1000000] [--layout dynamic] [--every 50000] [--out runs/soak]
 
 Trains ``ppo`` on its defaults for ``--frames`` frames (evaluations and checkpoints as usual, every
-``--every`` frames), samples RSS (``/proc/self/statm``) and the number of open file descriptors after every
-``--every`` frames into ``<out>/soak.csv`` (written as it goes), and prints the growth of each after the first
-100k frames. Passes when RSS grows by less than 5% and open files do not grow. Rerun with the same ``--out`` to
+``--every`` frames), samples RSS (``/proc/self/statm``) and the open files (apart from the CSV logger's one per
+metric name, counted on their own) after every ``--every`` frames into ``<out>/soak.csv`` (written as it goes),
+and prints the growth of each after the first 100k frames. Passes when RSS grows by less than 5% and the open
+files do not grow. Rerun with the same ``--out`` to
 resume an interrupted soak (the samples continue).
 """
 
@@ -24,8 +25,17 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def open_files() -> int:
-    return len(os.listdir("/proc/self/fd"))
+def open_files(metrics: Path) -> tuple[int, int]:
+    """(open files other than the CSV logger's, the logger's): the CSV logger keeps one file open per metric
+    name, and a metric first logged late (e.g. median steps to the goal, once one is reached) adds one."""
+    targets = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            targets.append(os.readlink(f"/proc/self/fd/{fd}"))
+        except OSError:  # the descriptor listdir itself used, closed by now
+            pass
+    logger = sum(t.startswith(str(metrics.resolve())) for t in targets)
+    return len(targets) - logger, logger
 
 
 class Sampler(Hook):
@@ -40,8 +50,8 @@ class Sampler(Hook):
             with self.path.open("a", newline="") as f:
                 writer = csv.writer(f)
                 if new:
-                    writer.writerow(["frames", "rss_mb", "open_files"])
-                writer.writerow([trainer.frames, f"{rss_mb():.1f}", open_files()])
+                    writer.writerow(["frames", "rss_mb", "open_files", "logger_files"])
+                writer.writerow([trainer.frames, f"{rss_mb():.1f}", *open_files(self.path.parent / "metrics")])
             self.next += self.every
 
     def state_dict(self):
@@ -73,7 +83,7 @@ def main() -> None:
     files_growth = int(last["open_files"]) - int(base["open_files"])
     print(f"RSS {base['rss_mb']} MiB at {base['frames']} frames, {last['rss_mb']} MiB at {last['frames']}: "
           f"{rss_growth:+.1%} (target < +5%); open files {base['open_files']} -> {last['open_files']} "
-          f"({files_growth:+d}, target 0)")
+          f"({files_growth:+d}, target 0), the logger's {base.get('logger_files')} -> {last.get('logger_files')}")
     if rss_growth >= 0.05 or files_growth > 0:
         raise SystemExit(1)
 
