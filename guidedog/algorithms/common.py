@@ -36,6 +36,10 @@ class NavigationConfig(RunConfig):
     curriculum_cells: str = option("route", "where a curriculum start lies: route (a cell of the A* route) | free "
                                             "(any free cell that reaches the goal, so side passages too)",
                                    choices=("route", "free"))
+    goal: str = option("fixed", "training episodes' goal: fixed (the layout's) | random (a free cell at least "
+                                "min_goal_distance from the start, drawn per episode; evaluation keeps the "
+                                "layout's goal)", choices=("fixed", "random"))
+    min_goal_distance: float = option(6.0, "goal=random: least geodesic distance (m) from the start", minimum=0)
     pedestrian_avoidance: str = option("stop", "how pedestrians give way to the dog: stop (the thesis's dynamic "
                                                "world) | sidestep (step aside in a corridor)",
                                        choices=AVOIDANCE_MODES)

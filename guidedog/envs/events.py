@@ -142,8 +142,9 @@ class ThesisReward:
             if not (isinstance(value, numbers.Real) and math.isfinite(value)):
                 raise ValueError(f"thesis reward {f.name} must be a finite number, got {value!r}")
 
-    def __call__(self, events: Mapping[str, np.ndarray], geodesic: np.ndarray, start_geodesic: float) -> np.ndarray:
-        frac = np.clip(np.asarray(geodesic, dtype=float) / max(start_geodesic, 1e-9), 0.0, 1.0)
+    def __call__(self, events: Mapping[str, np.ndarray], geodesic: np.ndarray, start_geodesic) -> np.ndarray:
+        """``start_geodesic``: the start's distance to the goal (metres), one for all or one per robot."""
+        frac = np.clip(np.asarray(geodesic, dtype=float) / np.maximum(start_geodesic, 1e-9), 0.0, 1.0)
         frac = np.where(np.isfinite(frac), frac, 1.0)
         reward = self.step_near + (self.step_far - self.step_near) * frac
         reward = reward + self.collision * events["collision"] + self.fall * events["fell"]

@@ -222,6 +222,10 @@ class Layout:
             best = np.where(inside & (value < best), value, best)
         return best
 
+    def distance_from(self, cell: Cell) -> np.ndarray:
+        """Geodesic (4-connected BFS) distance in cells from ``cell`` to every cell; ``inf`` where unreachable."""
+        return self._bfs((int(cell[0]), int(cell[1])))
+
     def _bfs(self, source: Cell) -> np.ndarray:
         dist = np.full(self.shape, np.inf)
         dist[source] = 0

@@ -9,6 +9,7 @@ It returns named keys only; the flat vector a network reads is :func:`guidedog.e
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections import defaultdict
@@ -51,19 +52,40 @@ class ResetDistribution:
     to the goal lies in ``band`` metres (the start is then moved up to a quarter cell away from walls, so it may
     sit in a neighbouring cell). ``probability`` is the default; :meth:`BatchedSimulator.reset` takes one per
     sub-env instead (how the TorchRL env's "reset_probability" input anneals a curriculum).
+
+    goal "fixed": the layout's goal. goal "random": every episode draws its goal among the free cells at least
+    ``min_goal_distance`` metres (geodesic) from the layout's start, and the start follows ``mode`` relative to
+    that goal (the fixed start, a cell of the A* route to it, or a cell in the distance band around it).
     """
 
     mode: str = "start"
     probability: float = 1.0
     band: tuple[float, float] = (0.0, float("inf"))
+    goal: str = "fixed"
+    min_goal_distance: float = 6.0
 
     def __post_init__(self):
         if self.mode not in ("start", "route", "band"):
             raise ValueError(f"reset mode must be 'start', 'route' or 'band', got {self.mode!r}")
+        if self.goal not in ("fixed", "random"):
+            raise ValueError(f"reset goal must be 'fixed' or 'random', got {self.goal!r}")
+        if not self.min_goal_distance >= 0:
+            raise ValueError(f"min_goal_distance must be >= 0 metres, got {self.min_goal_distance}")
         if not 0.0 <= self.probability <= 1.0:
             raise ValueError(f"reset probability must be in [0, 1], got {self.probability}")
         if not 0.0 <= self.band[0] <= self.band[1]:
             raise ValueError(f"reset band must be 0 <= lo <= hi metres, got {self.band}")
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeLayout:
+    """A sub-env's layout for the current episode (the base layout, or it with another goal) and what resets
+    and observations need of it, computed once per goal."""
+
+    layout: Layout
+    start_yaw: float
+    start_geodesic: float
+    route_points: np.ndarray
 
 
 @dataclass
@@ -112,9 +134,11 @@ class BatchedSimulator:
         self.batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=threads)
         self.tables = control_tables(self.gait)
         self.steps_per_macro = self.gait.steps_per_macro
-        self.start_yaw = start_heading(self.layout)
-        self.start_geodesic = float(self.layout.geodesic_distance(self.layout.start_xy))
-        self._route_points = self.layout.centred(self.layout.shortest_path()[:-1])
+        self._episodes: dict[tuple[int, int], EpisodeLayout] = {}  # per goal cell, built on first use
+        base = self._episode_layout(self.layout.goal)
+        self.episode_layouts: list[EpisodeLayout] = [base] * self.num_envs  # what each sub-env's episode runs
+        self._goal_xy = np.tile(np.asarray(self.layout.goal_xy, dtype=float), (self.num_envs, 1))
+        self._start_geodesic = np.full(self.num_envs, base.start_geodesic)
         self._qpos, self._qvel = self.batch.bind("qpos"), self.batch.bind("qvel")
         self._time = self.batch.bind("time")
         self._ctrl = self.batch.bind("ctrl")
@@ -176,7 +200,13 @@ class BatchedSimulator:
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         for i in ids:
             positions, targets, speeds = self.world.routes.sample(self.rngs[i])
-            xy, yaw = self._sample_start(self.rngs[i], positions[0], self.start_probability[i])
+            if dist.goal == "random":
+                goals = self._goal_cells()
+                self.episode_layouts[i] = self._episode_layout(goals[self.rngs[i].randint(len(goals))])
+                self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
+                self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
+            xy, yaw = self._sample_start(self.rngs[i], positions[0], self.start_probability[i],
+                                         self.episode_layouts[i])
             self._qpos[i, idx.robot_qpos] = np.concatenate([xy, [self.world.robot.standing_height], yaw_quat(yaw)])
             self._qvel[i, idx.robot_qvel] = 0.0
             if self.world.routes.count:
@@ -197,28 +227,53 @@ class BatchedSimulator:
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))
         return self.observation()
 
-    def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray,
-                      probability: float) -> tuple[np.ndarray, float]:
+    def _episode_layout(self, goal: tuple[int, int]) -> EpisodeLayout:
+        """The layout with ``goal`` as its goal (cached): its distance map, A* route and start heading."""
+        goal = (int(goal[0]), int(goal[1]))
+        if goal not in self._episodes:
+            layout = self.layout if goal == tuple(self.layout.goal) else dataclasses.replace(self.layout, goal=goal)
+            self._episodes[goal] = EpisodeLayout(
+                layout, start_heading(layout), float(layout.geodesic_distance(layout.start_xy)),
+                layout.centred(layout.shortest_path()[:-1]))
+        return self._episodes[goal]
+
+    def _goal_cells(self) -> np.ndarray:
+        """Free cells at least ``min_goal_distance`` (geodesic) from the layout's start: random goals' candidates."""
+        if not hasattr(self, "_goal_candidates"):
+            from_start = self.layout.distance_from(self.layout.start) * self.layout.cell_size
+            ok = np.isfinite(from_start) & (from_start >= self.reset_distribution.min_goal_distance)
+            blocked = {tuple(c) for route in self.layout.pedestrians for c in route.waypoints}
+            cells = [tuple(c) for c in np.argwhere(ok) if tuple(c) not in blocked]
+            if not cells:
+                raise ValueError(f"layout {self.layout.name!r}: no free cell lies "
+                                 f"{self.reset_distribution.min_goal_distance} m or more from the start: lower "
+                                 "min_goal_distance")
+            self._goal_candidates = np.array(cells, dtype=np.int64)
+        return self._goal_candidates
+
+    def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray, probability: float,
+                      episode: EpisodeLayout) -> tuple[np.ndarray, float]:
         """The fixed start, or with ``probability`` a curriculum start at least ``SPAWN_CLEARANCE`` from every
         pedestrian (a robot spawned inside one would be thrown over); after 20 crowded draws, the fixed start."""
         dist = self.reset_distribution
+        layout = episode.layout
         # the draw is consumed only when a curriculum is on, so the default stream matches load(seed)
         if dist.mode == "start" or rng.uniform() >= probability:
-            return self.layout.start_xy, self.start_yaw
+            return layout.start_xy, episode.start_yaw
         if dist.mode == "route":
-            candidates = self._route_points
+            candidates = episode.route_points
         else:
-            d = self.layout.distance_map * self.layout.cell_size
+            d = layout.distance_map * layout.cell_size
             lo, hi = dist.band
             cells = np.argwhere(np.isfinite(d) & (d >= lo) & (d <= hi) & (d > 0))
             if len(cells) == 0:
                 raise ValueError(f"no free cell has a geodesic distance to the goal within {dist.band} m")
-            candidates = self.layout.centred(cells)
+            candidates = layout.centred(cells)
         for _ in range(20):
             xy = candidates[rng.randint(len(candidates))]
             if len(pedestrians) == 0 or np.linalg.norm(pedestrians - xy, axis=-1).min() >= SPAWN_CLEARANCE:
                 return np.asarray(xy, dtype=float), float(rng.uniform(-np.pi, np.pi))
-        return self.layout.start_xy, self.start_yaw
+        return layout.start_xy, episode.start_yaw
 
     def place_robot(self, ids, xy, yaw: float) -> None:
         """Teleport robots ``ids`` to ``xy`` facing ``yaw`` (standing height, zero velocity), mid-episode."""
@@ -275,7 +330,8 @@ class BatchedSimulator:
         xy, quat = qpos[:, idx.robot_qpos][:, :2], qpos[:, idx.robot_qpos][:, 3:7]
         heading = heading_from_quat(quat)
         upright = upright_from_quat(quat)
-        events = detect_events(xy, upright, collided, self.steps[ids], self.layout.goal_xy, self.events_cfg, diverged)
+        goal_xy = self._goal_xy[ids]
+        events = detect_events(xy, upright, collided, self.steps[ids], goal_xy, self.events_cfg, diverged)
         sd = self._sensordata[ids]
         robot = self.world.robot
 
@@ -285,7 +341,7 @@ class BatchedSimulator:
         origin = self._xpos[ids, idx.torso_body]
         with self._timed("lidar rays"):
             lidar = self._cast_lidar(ids, origin, heading)
-        geodesic = self.layout.geodesic_distance(xy)
+        geodesic = self._geodesic(ids, xy)
         values = {
             "lidar": lidar,
             "gps": xy,
@@ -294,13 +350,13 @@ class BatchedSimulator:
             "accelerometer": sensor(robot.accelerometer),
             "upright": upright[:, None],
             "velocity": sensor(robot.velocimeter),
-            "goal_vector": egocentric(np.asarray(self.layout.goal_xy)[None] - xy, heading),
+            "goal_vector": egocentric(goal_xy - xy, heading),
             "touch": np.concatenate([sensor(s) for s in robot.touch_sensors], axis=-1),
             "geodesic_distance": geodesic[:, None],
             **{k: events[k][:, None] for k in EVENT_KEYS},
             "terminated": events["terminated"][:, None],
             "truncated": events["truncated"][:, None],
-            "reward": self.reward_fn(events, geodesic, self.start_geodesic)[:, None],
+            "reward": self.reward_fn(events, geodesic, self._start_geodesic[ids])[:, None],
         }
         broken = events["diverged"]
         if broken.any():  # what a broken simulation shows must not poison a learner: finite numbers, episode over
@@ -311,6 +367,27 @@ class BatchedSimulator:
             self._obs = {k: np.zeros((self.num_envs, *v.shape[1:]), dtype=v.dtype) for k, v in values.items()}
         for k, v in values.items():
             self._obs[k][ids] = v
+
+    def _geodesic(self, ids: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """Metres to each sub-env's own goal along the grid (one vectorised call per distinct goal)."""
+        episodes = [self.episode_layouts[i] for i in ids]
+        if all(e is episodes[0] for e in episodes):
+            return episodes[0].layout.geodesic_distance(xy)
+        out = np.empty(len(ids))
+        for episode in set(episodes):
+            members = np.array([e is episode for e in episodes])
+            out[members] = episode.layout.geodesic_distance(xy[members])
+        return out
+
+    @property
+    def start_geodesic(self) -> float:
+        """The fixed start's geodesic distance to the layout's goal (metres)."""
+        return self._episode_layout(self.layout.goal).start_geodesic
+
+    @property
+    def goal_xy(self) -> np.ndarray:
+        """Each sub-env's current goal, (N, 2) metres."""
+        return self._goal_xy.copy()
 
     def _cast_lidar(self, ids: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
         cfg = self.lidar_cfg
@@ -340,6 +417,7 @@ class BatchedSimulator:
             "ped_targets": self.ped_targets.copy(), "ped_speeds": self.ped_speeds.copy(),
             "rngs": [rng.get_state() for rng in self.rngs], "seed": self.seed_value,
             "observation": self.observation(),
+            "goals": [tuple(int(v) for v in e.layout.goal) for e in self.episode_layouts],
         }
         if self.randomisation.friction is not None:
             state["friction"] = self.batch.expand("geom_friction").copy()
@@ -359,6 +437,10 @@ class BatchedSimulator:
             self.batch.expand("geom_friction")[...] = state["friction"]
         for k, v in state["observation"].items():
             self._obs[k][...] = v
+        for i, goal in enumerate(state.get("goals", [])):
+            self.episode_layouts[i] = self._episode_layout(goal)
+            self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
+            self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
 
     @property
     def pedestrian_positions(self) -> np.ndarray:
