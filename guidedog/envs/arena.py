@@ -11,7 +11,9 @@ from guidedog.envs.layout import Layout
 # geoms (robot.ROBOT_GEOM_GROUP).
 FLOOR_GROUP = 0
 OBSTACLE_GROUP = 1
+HIDDEN_GROUP = 3  # a wall cell of the pool that this simulation's maze leaves free: no contacts, no rays
 WALL_HEIGHT = 0.5
+WALL_RGBA = (0.45, 0.45, 0.55, 1)
 
 
 def wall_boxes(walls: np.ndarray) -> list[tuple[int, int, int, int]]:
@@ -44,7 +46,11 @@ def wall_boxes(walls: np.ndarray) -> list[tuple[int, int, int, int]]:
 class MazeArena(composer.Arena):
     """A composer arena whose walls are the layout's wall cells, all inside one body named ``walls``."""
 
-    def _build(self, layout: Layout, timestep: float = 0.005, name: str = "maze"):
+    def _build(self, layout: Layout, timestep: float = 0.005, name: str = "maze", wall_pool: bool = False):
+        """``wall_pool``: one box per grid cell (``wall_r_c``) instead of merged boxes, those of free cells off
+        (no contacts, a group the LiDAR does not see, transparent), so a batch can give every simulation its own
+        maze by switching cells per simulation (``Batch.expand``), with no recompilation. Boxes never move or
+        resize, so MuJoCo's bounding volumes stay valid."""
         super()._build(name=name)
         self._layout = layout
         model = self.mjcf_model
@@ -63,11 +69,21 @@ class MazeArena(composer.Arena):
         )
         self._walls_body = model.worldbody.add("body", name="walls")
         cs = layout.cell_size
-        for i, (r, c, nr, nc) in enumerate(wall_boxes(layout.walls)):
+        if wall_pool:
+            for r in range(layout.shape[0]):
+                for c in range(layout.shape[1]):
+                    on = bool(layout.walls[r, c])
+                    x, y = layout.cell_to_world((r, c))
+                    self._walls_body.add(
+                        "geom", name=f"wall_{r}_{c}", type="box", size=(cs / 2, cs / 2, WALL_HEIGHT / 2),
+                        pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA if on else (*WALL_RGBA[:3], 0),
+                        group=OBSTACLE_GROUP if on else HIDDEN_GROUP, contype=int(on), conaffinity=int(on),
+                    )
+        for i, (r, c, nr, nc) in enumerate(() if wall_pool else wall_boxes(layout.walls)):
             centre = layout.cell_to_world((r + (nr - 1) / 2, c + (nc - 1) / 2))
             self._walls_body.add(
                 "geom", name=f"wall_{i}", type="box", size=(nc * cs / 2, nr * cs / 2, WALL_HEIGHT / 2),
-                pos=(centre[0], centre[1], WALL_HEIGHT / 2), rgba=(0.45, 0.45, 0.55, 1), group=OBSTACLE_GROUP,
+                pos=(centre[0], centre[1], WALL_HEIGHT / 2), rgba=WALL_RGBA, group=OBSTACLE_GROUP,
             )
         # Pedestrians are attached under one body so one contact sensor can match them all.
         self._crowd_body = model.worldbody.add("body", name="crowd")

@@ -12,7 +12,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -20,6 +21,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
+from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP
 from guidedog.envs.events import (
     EVENT_KEYS,
     clip_ranges,
@@ -86,6 +88,7 @@ class EpisodeLayout:
     start_yaw: float
     start_geodesic: float
     route_points: np.ndarray
+    maze: Layout  # the maze it was made from (``layout`` is it, or it with another goal)
 
 
 @dataclass
@@ -111,15 +114,39 @@ class BatchedSimulator:
         num_threads: int | None = None,
         reset: ResetDistribution | None = None,
         randomisation: Randomisation | None = None,
+        layouts: Sequence[str | Layout] | Iterator[Layout] | None = None,
+        layout_every: int = 1,
         **options,
     ):
+        """``layouts``: a different maze in every sub-env, all in this one batch: a list (each reset draws one
+        from the sub-env's stream) or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the
+        next), a new one every ``layout_every`` episodes. The world then holds one wall box per grid cell, switched
+        on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. Static mazes only:
+        layouts with pedestrians need per-sub-env routes (not yet)."""
         if not (isinstance(num_envs, int | np.integer) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if not (isinstance(layout_every, int | np.integer) and layout_every >= 1):
+            raise ValueError(f"layout_every must be a positive int of episodes, got {layout_every!r}")
         configs = split_options(options)
         if configs.pop("camera", False):
             raise ValueError("the batched simulator has no camera observation; use guidedog.envs.load(camera=True)")
         configs.pop("camera_size", None)
+        self._layout_list, self._layout_stream = None, None
+        if layouts is not None:
+            if isinstance(layouts, Iterator):
+                self._layout_stream = layouts
+                layout = self._checked(next(layouts))
+            else:
+                self._layout_list = [self._checked(resolve_layout(x)) for x in layouts]
+                if not self._layout_list:
+                    raise ValueError("layouts is empty: give at least one layout")
+                layout = self._layout_list[0]
+            for other in self._layout_list or ():
+                if other.shape != layout.shape or other.cell_size != layout.cell_size:
+                    raise ValueError(f"layouts must share one grid: {other.name!r} is {other.shape} of "
+                                     f"{other.cell_size} m cells, {layout.name!r} {layout.shape} of {layout.cell_size}")
         self.layout = resolve_layout(layout)
+        self.layout_every = int(layout_every)
         self.gait, self.events_cfg = configs["gait"], configs["events"]
         self.lidar_cfg: LidarConfig = configs["lidar"]
         self.reward_fn = configs["reward"]
@@ -127,15 +154,16 @@ class BatchedSimulator:
         self.num_envs = int(num_envs)
         self.reset_distribution = reset or ResetDistribution()
         self.randomisation = randomisation or Randomisation()
-        self.world = World(self.layout, self.gait)
+        self.world = World(self.layout, self.gait, wall_pool=layouts is not None)
         self.model = self.world.compile()
         self.index = WorldIndex.from_world(self.world, self.model)
         threads = num_threads if num_threads is not None else min(self.num_envs, os.cpu_count() or 1)
         self.batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=threads)
         self.tables = control_tables(self.gait)
         self.steps_per_macro = self.gait.steps_per_macro
-        self._episodes: dict[tuple[int, int], EpisodeLayout] = {}  # per goal cell, built on first use
-        base = self._episode_layout(self.layout.goal)
+        self._episodes: OrderedDict[tuple[int, tuple[int, int]], EpisodeLayout] = OrderedDict()  # LRU, per maze+goal
+        self._goal_candidates: dict[int, np.ndarray] = {}
+        base = self._episode_layout(self.layout, self.layout.goal)
         self.episode_layouts: list[EpisodeLayout] = [base] * self.num_envs  # what each sub-env's episode runs
         self._goal_xy = np.tile(np.asarray(self.layout.goal_xy, dtype=float), (self.num_envs, 1))
         self._start_geodesic = np.full(self.num_envs, base.start_geodesic)
@@ -145,6 +173,10 @@ class BatchedSimulator:
         self._xpos, self._sensordata = self.batch.bind("xpos"), self.batch.bind("sensordata")
         n, p = self.num_envs, self.world.routes.count
         self.steps = np.zeros(n, dtype=np.int64)
+        self.episodes_on_layout = np.full(n, -1, dtype=np.int64)  # -1: no maze drawn yet (a wall pool only)
+        if self.world.wall_pool:
+            self._cell_fields = {f: self.batch.expand(f) for f in ("geom_contype", "geom_conaffinity", "geom_group",
+                                                                   "geom_rgba")}
         self.start_probability = np.zeros(n)  # the curriculum probability each sub-env's episode started with
         self.ped_targets = np.zeros((n, p), dtype=np.int64)
         self.ped_speeds = np.zeros((n, p))
@@ -200,11 +232,14 @@ class BatchedSimulator:
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         for i in ids:
             positions, targets, speeds = self.world.routes.sample(self.rngs[i])
+            maze = self._draw_maze(i)
             if dist.goal == "random":
-                goals = self._goal_cells()
-                self.episode_layouts[i] = self._episode_layout(goals[self.rngs[i].randint(len(goals))])
-                self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
-                self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
+                goals = self._goal_cells(maze)
+                self.episode_layouts[i] = self._episode_layout(maze, goals[self.rngs[i].randint(len(goals))])
+            elif self.episode_layouts[i].layout is not maze:
+                self.episode_layouts[i] = self._episode_layout(maze, maze.goal)
+            self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
+            self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
             xy, yaw = self._sample_start(self.rngs[i], positions[0], self.start_probability[i],
                                          self.episode_layouts[i])
             self._qpos[i, idx.robot_qpos] = np.concatenate([xy, [self.world.robot.standing_height], yaw_quat(yaw)])
@@ -227,29 +262,75 @@ class BatchedSimulator:
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))
         return self.observation()
 
-    def _episode_layout(self, goal: tuple[int, int]) -> EpisodeLayout:
-        """The layout with ``goal`` as its goal (cached): its distance map, A* route and start heading."""
+    def _episode_layout(self, maze: Layout, goal: tuple[int, int]) -> EpisodeLayout:
+        """``maze`` with ``goal`` as its goal (cached, least recently used out): its distance map, A* route and
+        start heading."""
         goal = (int(goal[0]), int(goal[1]))
-        if goal not in self._episodes:
-            layout = self.layout if goal == tuple(self.layout.goal) else dataclasses.replace(self.layout, goal=goal)
-            self._episodes[goal] = EpisodeLayout(
+        key = (id(maze), goal)
+        if key in self._episodes:
+            self._episodes.move_to_end(key)
+        else:
+            layout = maze if goal == tuple(maze.goal) else dataclasses.replace(maze, goal=goal)
+            self._episodes[key] = EpisodeLayout(
                 layout, start_heading(layout), float(layout.geodesic_distance(layout.start_xy)),
-                layout.centred(layout.shortest_path()[:-1]))
-        return self._episodes[goal]
+                layout.centred(layout.shortest_path()[:-1]), maze)
+            while len(self._episodes) > 4 * self.num_envs + 8:
+                self._episodes.popitem(last=False)
+        return self._episodes[key]
 
-    def _goal_cells(self) -> np.ndarray:
-        """Free cells at least ``min_goal_distance`` (geodesic) from the layout's start: random goals' candidates."""
-        if not hasattr(self, "_goal_candidates"):
-            from_start = self.layout.distance_from(self.layout.start) * self.layout.cell_size
+    def _goal_cells(self, maze: Layout) -> np.ndarray:
+        """Free cells at least ``min_goal_distance`` (geodesic) from ``maze``'s start: random goals' candidates."""
+        if id(maze) not in self._goal_candidates:
+            if len(self._goal_candidates) > 4 * self.num_envs + 8:
+                self._goal_candidates.clear()
+            from_start = maze.distance_from(maze.start) * maze.cell_size
             ok = np.isfinite(from_start) & (from_start >= self.reset_distribution.min_goal_distance)
-            blocked = {tuple(c) for route in self.layout.pedestrians for c in route.waypoints}
+            blocked = {tuple(c) for route in maze.pedestrians for c in route.waypoints}
             cells = [tuple(c) for c in np.argwhere(ok) if tuple(c) not in blocked]
             if not cells:
-                raise ValueError(f"layout {self.layout.name!r}: no free cell lies "
+                raise ValueError(f"layout {maze.name!r}: no free cell lies "
                                  f"{self.reset_distribution.min_goal_distance} m or more from the start: lower "
                                  "min_goal_distance")
-            self._goal_candidates = np.array(cells, dtype=np.int64)
-        return self._goal_candidates
+            self._goal_candidates[id(maze)] = np.array(cells, dtype=np.int64)
+        return self._goal_candidates[id(maze)]
+
+    @staticmethod
+    def _checked(maze) -> Layout:
+        maze = resolve_layout(maze)
+        if maze.pedestrians:
+            raise ValueError(f"layout {maze.name!r} has pedestrians: per-sub-env mazes (layouts=...) are static "
+                             "only for now")
+        return maze
+
+    def _draw_maze(self, i: int) -> Layout:
+        """The maze sub-env ``i`` runs next: the same one until ``layout_every`` episodes ran on it."""
+        current = self.episode_layouts[i].maze
+        if self._layout_list is None and self._layout_stream is None:
+            return current
+        if 0 <= self.episodes_on_layout[i] < self.layout_every:
+            self.episodes_on_layout[i] += 1
+            return current
+        if self._layout_stream is not None:
+            maze = self._checked(next(self._layout_stream))
+        else:
+            maze = self._layout_list[self.rngs[i].randint(len(self._layout_list))]
+        self.set_maze(i, maze)
+        self.episodes_on_layout[i] = 1
+        return maze
+
+    def set_maze(self, i: int, maze: Layout) -> None:
+        """Switch sub-env ``i``'s walls to ``maze``'s (its next reset places the robot in it)."""
+        if not self.world.wall_pool:
+            raise ValueError("this simulator compiled one maze; build it with layouts=[...] to switch mazes")
+        if maze.shape != self.layout.shape:
+            raise ValueError(f"maze {maze.name!r} is {maze.shape}, the batch's grid is {self.layout.shape}")
+        cells, on = self.index.wall_cells, maze.walls
+        f = self._cell_fields
+        f["geom_contype"][i, cells] = on
+        f["geom_conaffinity"][i, cells] = on
+        f["geom_group"][i, cells] = np.where(on, OBSTACLE_GROUP, HIDDEN_GROUP)
+        f["geom_rgba"][i, cells, 3] = on
+        self.episode_layouts[i] = self._episode_layout(maze, maze.goal)
 
     def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray, probability: float,
                       episode: EpisodeLayout) -> tuple[np.ndarray, float]:
@@ -382,7 +463,7 @@ class BatchedSimulator:
     @property
     def start_geodesic(self) -> float:
         """The fixed start's geodesic distance to the layout's goal (metres)."""
-        return self._episode_layout(self.layout.goal).start_geodesic
+        return self._episode_layout(self.layout, self.layout.goal).start_geodesic
 
     @property
     def goal_xy(self) -> np.ndarray:
@@ -418,6 +499,8 @@ class BatchedSimulator:
             "rngs": [rng.get_state() for rng in self.rngs], "seed": self.seed_value,
             "observation": self.observation(),
             "goals": [tuple(int(v) for v in e.layout.goal) for e in self.episode_layouts],
+            "mazes": [e.maze.to_text() for e in self.episode_layouts] if self.world.wall_pool else None,
+            "episodes_on_layout": self.episodes_on_layout.copy(),
         }
         if self.randomisation.friction is not None:
             state["friction"] = self.batch.expand("geom_friction").copy()
@@ -437,8 +520,15 @@ class BatchedSimulator:
             self.batch.expand("geom_friction")[...] = state["friction"]
         for k, v in state["observation"].items():
             self._obs[k][...] = v
+        mazes = state.get("mazes")
+        if mazes is not None:
+            for i, text in enumerate(mazes):
+                if text != self.episode_layouts[i].maze.to_text():
+                    self.set_maze(i, Layout.from_text(text, shape=self.layout.shape, cell_size=self.layout.cell_size))
+        if "episodes_on_layout" in state:
+            self.episodes_on_layout[:] = state["episodes_on_layout"]
         for i, goal in enumerate(state.get("goals", [])):
-            self.episode_layouts[i] = self._episode_layout(goal)
+            self.episode_layouts[i] = self._episode_layout(self.episode_layouts[i].maze, goal)
             self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
             self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
 

@@ -28,10 +28,11 @@ class World:
     included: walking head-on into a wall, the toes are often the only geoms that touch it.
     """
 
-    def __init__(self, layout: Layout, gait: GaitConfig | None = None):
+    def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: bool = False):
         self.layout = layout
         self.gait = gait or GaitConfig()
-        self.arena = MazeArena(layout, timestep=self.gait.timestep)
+        self.wall_pool = wall_pool
+        self.arena = MazeArena(layout, timestep=self.gait.timestep, wall_pool=wall_pool)
         self.robot = Quadruped()
         self.arena.add_free_entity(self.robot)
         self.routes = PedestrianRoutes(layout)
@@ -69,6 +70,7 @@ class WorldIndex:
     sensor: dict  # name -> slice into sensordata
     contact_rows: np.ndarray  # sensordata rows of the robot-vs-walls and robot-vs-crowd contact counts
     robot_bodies: np.ndarray  # body ids of the robot (excluded from its own LiDAR)
+    wall_cells: np.ndarray | None = None  # (rows, cols) geom ids of a wall pool's per-cell boxes, else None
 
     @classmethod
     def from_world(cls, world: World, model: mujoco.MjModel) -> WorldIndex:
@@ -89,6 +91,12 @@ class WorldIndex:
         contact_rows = np.array([sensor[n].start for n in physics_names.contact_sensors])
         torso = _id(model, mujoco.mjtObj.mjOBJ_BODY, physics_names.torso)
         robot_bodies = np.array([b for b in range(model.nbody) if _is_descendant(model, b, torso)])
+        wall_cells = None
+        if world.wall_pool:
+            walls = world.arena.walls_body
+            rows, cols = world.layout.shape
+            wall_cells = np.array([[_id(model, mujoco.mjtObj.mjOBJ_GEOM, walls.find("geom", f"wall_{r}_{c}")
+                                        .full_identifier) for c in range(cols)] for r in range(rows)])
         return cls(
             robot_qpos=robot_qpos,
             robot_qvel=robot_qvel,
@@ -101,6 +109,7 @@ class WorldIndex:
             sensor=sensor,
             contact_rows=contact_rows,
             robot_bodies=robot_bodies,
+            wall_cells=wall_cells,
         )
 
 
