@@ -111,11 +111,30 @@ def bench_gym(layout: str, seconds: float) -> float:
     return calls / elapsed
 
 
+def bench_mazes(num_envs: int, seconds: float) -> None:
+    """One fixed generated maze (merged wall boxes) against the per-cell wall pool with that maze, and a stream
+    with a new maze every episode (100-macro episodes, so resets happen), in one run."""
+    from guidedog.envs import mazes
+
+    def world(**kw):
+        env = TransformedEnv(make_env(num_envs=num_envs, seed=0, time_limit=100, **kw), FlatObservation())
+        env.reset()
+        return env
+
+    fixed = bench_env(world(layout=mazes.generate(1)), seconds)
+    pool = bench_env(world(layouts=[mazes.generate(1)]), seconds)
+    stream = bench_env(world(layouts=mazes.stream(seed=0)), seconds)
+    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes: one fixed maze {fixed:.0f} macro-steps/s; the wall "
+          f"pool with that maze {pool:.0f} ({pool / fixed:.0%}); a stream, a new maze every episode {stream:.0f} "
+          f"({stream / fixed:.0%}; target >= 90%)")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", default="dynamic")
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64])
+    parser.add_argument("--mazes", type=int, default=0, help="also a maze per sub-env at this num_envs (0: skip)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"layout={args.layout}  cores={os.cpu_count()}  {args.seconds:.0f} s per measurement")
@@ -146,6 +165,8 @@ def main():
         print(f"  num_envs={n:<3} total {total:7.2f} ms: "
               + ", ".join(f"{k} {parts[k]:.2f} ({parts[k] / total:.0%})" for k in shown))
     print("\ntargets at num_envs >= 16: env/raw >= 90%, env vs one-env gym loop >= 1.6x")
+    if args.mazes:
+        bench_mazes(args.mazes, args.seconds)
 
 
 if __name__ == "__main__":
