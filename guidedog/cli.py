@@ -50,19 +50,23 @@ def _parse(defaults, argv: list[str]):
     return apply_overrides(defaults, argv)
 
 
-def _run_dir(argv: list[str], command: str) -> tuple[str, list[str]]:
+def _positional(argv: list[str], usage: str) -> tuple[str, list[str]]:
+    """The command's first argument (not a key=value or an option) and the rest; else a usage error."""
     if not argv or "=" in argv[0] or argv[0].startswith("-"):
-        raise ValueError(f"usage: guidedog {command} RUN_DIR [key=value ...] (see guidedog {command} --help)")
+        raise ValueError(f"usage: {usage}")
     return argv[0], argv[1:]
+
+
+def _run_dir(argv: list[str], command: str) -> tuple[str, list[str]]:
+    return _positional(argv, f"guidedog {command} RUN_DIR [key=value ...] (see guidedog {command} --help)")
 
 
 def cmd_train(argv: list[str]) -> None:
     from guidedog.algorithms import get_algorithm
     from guidedog.training import train_from_cli
 
-    if not argv or "=" in argv[0] or argv[0].startswith("-"):
-        raise ValueError("usage: guidedog train ALGO [key=value ...]; ALGO is one of the registered algorithms")
-    train_from_cli(get_algorithm(argv[0]).default_config(), argv[1:])
+    name, rest = _positional(argv, "guidedog train ALGO [key=value ...]; ALGO is one of the registered algorithms")
+    train_from_cli(get_algorithm(name).default_config(), rest)
 
 
 def cmd_eval(argv: list[str]) -> None:

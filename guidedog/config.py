@@ -214,8 +214,13 @@ def to_dict(config) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
 
 
+def config_json(config) -> str:
+    """The config as the JSON text a run folder's ``config.json`` holds (what :func:`load_config` reads)."""
+    return json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n"
+
+
 def save_config(config, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
+    Path(path).write_text(config_json(config))
 
 
 def load_config(cls, path: str | Path):

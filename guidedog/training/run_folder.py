@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import csv
 import fcntl
-import json
 import os
 from pathlib import Path
 
-from guidedog.config import ConfigError, load_config, to_dict
+from guidedog.config import ConfigError, config_json, load_config
 
 
 class RunFolderError(ValueError):
@@ -48,7 +47,7 @@ class RunFolder:
             )
         folder.path.mkdir(parents=True, exist_ok=True)
         folder.lock()
-        write_atomic(folder.config_path, json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
+        write_atomic(folder.config_path, config_json(config))
         return folder
 
     @classmethod
