@@ -56,6 +56,7 @@ class Validated:
 
 
 LOGGER_KINDS = ("csv", "tensorboard", "wandb")
+COLLECTOR_KINDS = ("local", "ray")
 BUDGET_KEYS = ("total_frames", "max_episodes", "eval_every", "logger", "progress")  # may change on resume
 
 
@@ -71,6 +72,11 @@ class RunConfig(Validated):
     num_envs: int = option(32, "robots stepped together in one batched env", minimum=1)
     num_workers: int = option(1, "collector processes, each stepping num_envs robots (1: in this process)",
                               minimum=1)
+    collector: str = option("local", "local: in this process or num_workers processes | ray: TorchRL's RayCollector, "
+                                     "num_collectors Ray actors (pip install -e .[ray]; docs/scale.md)",
+                            choices=COLLECTOR_KINDS)
+    num_collectors: int = option(1, "collector=ray: Ray actors, each stepping num_envs robots (batches stack them)",
+                                 minimum=1)
     logger: str = option("csv", "csv | tensorboard | wandb (wandb runs offline without an account)",
                          choices=LOGGER_KINDS)
     run_dir: str = option("", "run folder; default runs/<algorithm>_<layout>_s<seed>")
@@ -88,6 +94,15 @@ class RunConfig(Validated):
     torch_threads: int = option(1, "torch threads while training (restored afterwards; 0: leave as is)", minimum=0)
     checkpoint_replay_mb: int = option(1024, "a replay buffer up to this size (MiB) is saved in last.pt, so a resumed "
                                              "run continues exactly; a larger one starts empty again", minimum=0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.collector == "ray" and self.num_workers > 1:
+            raise ConfigError(f"collector=ray with num_workers={self.num_workers}: each Ray collector steps num_envs "
+                              "robots in one actor; ask for more actors with num_collectors")
+        if self.collector == "local" and self.num_collectors > 1:
+            raise ConfigError(f"num_collectors={self.num_collectors} needs collector=ray (local collection in "
+                              "several processes: num_workers)")
 
 
 def _strip_optional(tp):

@@ -10,36 +10,32 @@ run folder with summary.json is finished and skipped, one without it was interru
 again (runs are seeded, so a restart reproduces what the lost one would have done); a failure writes the
 traceback to the run folder's error.txt and the other runs go on. Then the analysis (statistics.json), the
 figures (figures/) and the report (report.md, report.html) are built from whatever runs finished.
+
+``backend=ray`` dispatches the same per-run process as one Ray task each (:mod:`guidedog.analysis.ray_backend`,
+imported only then): on a Ray started on this machine or on a cluster (``address=``), ``cpus_per_run`` CPUs
+reserved per run, and a run whose worker dies retried (``max_retries``) from its last checkpoint.
 """
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
-import os
 import shlex
-import shutil
-import signal
-import subprocess
 import sys
-import threading
 import time
-import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 from guidedog.algorithms import available, get_algorithm
 from guidedog.analysis.figures import make_figures
+from guidedog.analysis.processes import _child, execute, prepare, record_failure
 from guidedog.analysis.report import write_report
 from guidedog.analysis.statistics import analyse
-from guidedog.config import ConfigError, apply_overrides, option, to_dict
+from guidedog.config import ConfigError, Validated, apply_overrides, option, to_dict
 from guidedog.logging import to_jsonable
-from guidedog.training import train
 
 IGNORED_KEYS = ("run_dir", "progress", "resume")  # config keys that do not change what a run computes
+BACKENDS = ("local", "ray")
 
 
 class StudyError(ValueError):
@@ -47,8 +43,8 @@ class StudyError(ValueError):
 
 
 @dataclass
-class StudyConfig:
-    """The grid, the budget per run and where the study lives."""
+class StudyConfig(Validated):
+    """The grid, the budget per run, where the study lives and what runs it (local processes or Ray)."""
 
     algorithms: list[str] = option(["q", "dqn", "ppo"], "registered algorithm names")
     layouts: list[str] = option(["simple", "dynamic"], "built-in layout names or paths to text maps")
@@ -64,6 +60,13 @@ class StudyConfig:
     bootstrap: int = option(2000, "bootstrap resamples for the IQM and probability-of-improvement CIs")
     formats: list[str] = option(["png", "svg"], "figure file formats")
     report_only: bool = option(False, "train nothing: rebuild statistics, figures and report from the folder")
+    backend: str = option("local", "local: processes on this machine | ray: one Ray task per run (pip install -e "
+                                   ".[ray]; docs/scale.md)", choices=BACKENDS)
+    address: str = option("", "backend=ray: '' starts Ray here with workers x cpus_per_run CPUs; auto: the running "
+                              "cluster; ray://HOST:PORT (Ray Client) or HOST:PORT (the head's GCS)")
+    cpus_per_run: int = option(1, "backend=ray: CPUs each run reserves", minimum=1)
+    max_retries: int = option(2, "backend=ray: retries of a run whose worker or process died (it resumes from its "
+                                 "last checkpoint)", minimum=0)
 
 
 # ---------------------------------------------------------------------------------------------------- planning
@@ -155,119 +158,6 @@ def check_finished(runs: list[dict]) -> None:
                              "use another out= or delete that run folder")
 
 
-# ---------------------------------------------------------------------------------------------------- processes
-def _child(algorithm: str, args: list[str], run_dir: str) -> None:
-    """One run in a fresh process (stdout/stderr already go to train.log): one torch thread, the traceback to
-    error.txt on failure."""
-    folder = Path(run_dir)
-    _die_with_parent()
-    try:
-        torch.set_num_threads(1)
-        cfg = apply_overrides(get_algorithm(algorithm).default_config(), args)
-        train(algorithm, cfg)
-    except BaseException:
-        (folder / "error.txt").write_text(traceback.format_exc())
-        traceback.print_exc()
-        raise SystemExit(1) from None
-
-
-_CHILD = "import json, sys; from guidedog.analysis.study import _child; _child(*json.loads(sys.argv[1]))"
-
-
-def _launch(run: dict) -> subprocess.Popen:
-    """A fresh interpreter per run (``python -c``), not ``multiprocessing``: nothing of the caller's main module
-    is re-imported (unguarded scripts and notebooks work) and a crash in C only loses that run."""
-    run["dir"].mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    package_root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
-    payload = json.dumps([run["algorithm"], run["args"], str(run["dir"])])
-    with open(run["dir"] / "train.log", "w") as log:
-        return subprocess.Popen([sys.executable, "-c", _CHILD, payload], stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env={**env, "GUIDEDOG_STUDY_PID": str(os.getpid())})
-
-
-def _die_with_parent() -> None:
-    """Linux: this run gets SIGTERM if the study process dies (even by SIGKILL), so no orphan keeps writing into
-    a folder that the next study run deletes; exits at once if the study is already gone."""
-    parent = os.environ.get("GUIDEDOG_STUDY_PID")
-    if not sys.platform.startswith("linux") or not parent:
-        return
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != int(parent):
-        raise SystemExit("the study process is gone")
-
-
-class _Terminated(Exception):
-    """SIGTERM to the study process, raised so that its children are stopped on the way out."""
-
-
-def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
-    raise _Terminated()
-
-
-def execute(runs: list[dict], workers: int, log=print) -> dict[str, list[str]]:
-    """Train the runs not yet finished, ``workers`` processes at a time; returns run names by outcome."""
-    outcome: dict[str, list[str]] = {"skipped": [], "restarted": [], "ran": [], "failed": []}
-    todo = []
-    for run in runs:
-        if (run["dir"] / "summary.json").exists():
-            outcome["skipped"].append(run["name"])
-            continue
-        if run["dir"].exists():  # interrupted or failed before: start again from nothing
-            shutil.rmtree(run["dir"])
-            outcome["restarted"].append(run["name"])
-        todo.append(run)
-    if outcome["skipped"]:
-        log(f"{len(outcome['skipped'])} finished run(s) skipped")
-    active: dict[str, tuple] = {}
-    total, started = len(todo), 0
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
-        while todo or active:
-            while todo and len(active) < workers:
-                run = todo.pop(0)
-                started += 1
-                log(f"[{started}/{total}] start {run['name']}")
-                active[run["name"]] = (run, _launch(run), time.time())
-            time.sleep(0.2)
-            for name, (run, proc, t0) in list(active.items()):
-                if proc.poll() is None:
-                    continue
-                del active[name]
-                ok = proc.returncode == 0 and (run["dir"] / "summary.json").exists()
-                if ok:
-                    outcome["ran"].append(name)
-                    log(f"done {name} in {time.time() - t0:.0f} s")
-                    continue
-                error = run["dir"] / "error.txt"
-                if not error.exists():
-                    error.write_text(f"the training process exited with code {proc.returncode} without a summary "
-                                     f"(killed or crashed; see train.log)\n")
-                outcome["failed"].append(name)
-                last = [ln for ln in error.read_text(errors="replace").splitlines() if ln.strip()][-1:]
-                log(f"FAILED {name}: {last[0] if last else proc.returncode} (traceback in {error})")
-    except _Terminated:
-        log("terminated: stopping the runs in progress (they restart on the next study run)")
-        raise SystemExit(143) from None
-    finally:
-        for _run, proc, _t0 in active.values():  # interrupted: stop our children; their folders restart next time
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-    return outcome
-
-
 # ---------------------------------------------------------------------------------------------------- study
 def command_line(cfg: StudyConfig) -> str:
     """The recipe command that reproduces ``cfg`` (the keys that differ from the defaults)."""
@@ -343,15 +233,26 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None, log=print) -> dic
         return {"runs": {}, **build_outputs(cfg, log)}
     runs = plan(cfg)
     check_finished(runs)
+    if cfg.backend == "ray":  # Ray installed and the address reachable, before anything is written
+        from guidedog.analysis.ray_backend import preflight
+
+        preflight(cfg)
     save_study(cfg, runs, argv)
+    where = f"{cfg.workers} at a time" if cfg.backend == "local" else \
+        f"on Ray ({cfg.address or 'started here'}), {cfg.cpus_per_run} CPU(s) each"
     log(f"study {out}: {len(cfg.algorithms)} algorithm(s) x {len(cfg.layouts)} layout(s) x {cfg.seeds} seed(s) "
-        f"= {len(runs)} runs, {cfg.workers} at a time")
+        f"= {len(runs)} runs, {where}")
     t0 = time.time()
-    outcome = execute(runs, cfg.workers, log)
+    if cfg.backend == "ray":
+        from guidedog.analysis.ray_backend import execute_ray  # only here: backend=local needs no Ray
+
+        outcome = execute_ray(runs, cfg, log)
+    else:
+        outcome = execute(runs, cfg.workers, log)
     log(f"training: {len(outcome['ran'])} ran, {len(outcome['skipped'])} skipped, {len(outcome['failed'])} failed "
         f"in {time.time() - t0:.0f} s")
     return {"runs": outcome, **build_outputs(cfg, log)}
 
 
-__all__ = ["StudyConfig", "StudyError", "build_outputs", "command_line", "execute", "load_study", "plan",
-           "run_name", "run_study"]
+__all__ = ["BACKENDS", "StudyConfig", "StudyError", "_child", "build_outputs", "command_line", "execute", "load_study",
+           "plan", "prepare", "record_failure", "run_name", "run_study"]

@@ -1,13 +1,17 @@
 """Collector and replay-buffer factories: TorchRL's classes with the defaults this project relies on.
 
 Why a factory rather than calling TorchRL directly: one call picks the single-process :class:`Collector` or the
-multi-process :class:`MultiSyncCollector` from ``num_workers``, fixes the defaults every recipe wants
-(flat batches, no trajectory splitting, seeded workers) and turns the easy mistakes (an env *instance* handed to
-several processes) into clear errors. Anything else TorchRL accepts passes through ``**kwargs``.
+multi-process :class:`MultiSyncCollector` from ``num_workers`` (or, ``collector="ray"``, TorchRL's
+:class:`~torchrl.collectors.distributed.RayCollector` with ``num_collectors`` Ray actors), fixes the defaults every
+recipe wants (flat batches, no trajectory splitting, seeded workers) and turns the easy mistakes (an env
+*instance* handed to several processes) into clear errors. Anything else TorchRL accepts passes through
+``**kwargs``. Ray is imported only for ``collector="ray"``.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -20,7 +24,11 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-__all__ = ["make_collector", "make_replay_buffer"]
+from guidedog.errors import require_ray
+
+__all__ = ["COLLECTORS", "make_collector", "make_replay_buffer"]
+
+COLLECTORS = ("local", "ray")
 
 
 def make_collector(
@@ -35,6 +43,8 @@ def make_collector(
     *,
     seed: int | None = None,
     split_trajs: bool = False,
+    collector: str = "local",
+    num_collectors: int = 1,
     **kwargs: Any,
 ) -> BaseCollector:
     """A TorchRL collector: :class:`Collector` in this process if ``num_workers == 1``, else a
@@ -61,8 +71,16 @@ def make_collector(
             derived from it, so the workers do not collect the same episodes.
         split_trajs: False (the default) keeps the flat ``[..., T]`` batch: cheaper, what GAE and replay
             buffers expect, and episode boundaries stay readable from ("next", "done").
+        collector: ``"local"`` (the above) or ``"ray"``: a :class:`~torchrl.collectors.distributed.RayCollector`
+            of ``num_collectors`` Ray actors (1 CPU each), each building its own env from ``create_env_fn`` and
+            running a :class:`Collector` with a copy of ``policy``; batches are ``[num_collectors, N, T]``
+            (``frames_per_batch`` split evenly over them, each share rounded up to whole env steps). Ray is
+            started in this process if it is not running (on this machine, or joining ``RAY_ADDRESS``) and
+            stopped at ``shutdown()``.
+            Call ``collector.update_policy_weights_()`` after each update, as with several workers: every actor
+            gets the policy's parameters and buffers (the curriculum's reset probability is one).
         **kwargs: passed to the TorchRL class (``max_frames_per_traj``, ``postproc``, ``replay_buffer``,
-            ``cat_results``, ``update_at_each_batch``, ...).
+            ``cat_results``, ``update_at_each_batch``, ``remote_configs`` for Ray, ...).
 
     Call ``collector.shutdown()`` at the end: it stops the worker processes and closes the env (an env
     instance passed in is closed too: pass ``shutdown(close_env=False)`` to keep it). With several workers, call
@@ -70,6 +88,16 @@ def make_collector(
     TorchRL uses the "spawn" start method (so ``create_env_fn`` and ``policy`` must be picklable and the
     script needs an ``if __name__ == "__main__":`` guard) and sets each worker to 1 torch thread.
     """
+    if collector not in COLLECTORS:
+        raise ValueError(f"collector must be one of {' | '.join(COLLECTORS)}, got {collector!r}")
+    if collector == "ray":
+        if num_workers != 1:
+            raise ValueError(f"collector='ray' with num_workers={num_workers}: ask for Ray actors with "
+                             "num_collectors (each steps a whole batched env)")
+        return _make_ray_collector(create_env_fn, policy, frames_per_batch, total_frames, num_collectors, device,
+                                   init_random_frames, exploration_type, seed, split_trajs, kwargs)
+    if num_collectors != 1:
+        raise ValueError(f"num_collectors={num_collectors} needs collector='ray'")
     if isinstance(create_env_fn, Sequence) and not isinstance(create_env_fn, str | bytes):
         env_fns = list(create_env_fn)
         if not env_fns:
@@ -112,6 +140,50 @@ def make_collector(
         if isinstance(policy, nn.Module):
             common.setdefault("weight_sync_schemes", {"policy": SharedMemWeightSyncScheme(atomic=True)})
         collector = MultiSyncCollector(env_fns, policy, **common)
+    if seed is not None:
+        collector.set_seed(int(seed))
+    return collector
+
+
+def _make_ray_collector(create_env_fn, policy, frames_per_batch: int, total_frames: int, num_collectors: int,
+                        device, init_random_frames: int, exploration_type, seed, split_trajs: bool,
+                        kwargs: dict) -> BaseCollector:
+    """TorchRL's RayCollector in sync mode (every actor collects ``frames_per_batch / num_collectors`` frames of
+    the same policy version; the batch stacks them), weight sync set up and pushed once before the first batch."""
+    if isinstance(create_env_fn, Sequence) and not isinstance(create_env_fn, str | bytes):
+        env_fns = list(create_env_fn)
+        if num_collectors not in (1, len(env_fns)):
+            raise ValueError(f"num_collectors={num_collectors} but {len(env_fns)} env constructors were given")
+    else:
+        if not isinstance(num_collectors, int) or isinstance(num_collectors, bool) or num_collectors < 1:
+            raise ValueError(f"num_collectors must be a positive int, got {num_collectors!r}")
+        env_fns = [create_env_fn] * num_collectors
+    if any(isinstance(fn, EnvBase) for fn in env_fns):
+        raise TypeError("collector='ray' builds the env inside each Ray actor, so create_env_fn must be a picklable "
+                        "callable (e.g. functools.partial(guidedog.envs.make_env, 'simple', 16)), not an env instance")
+    if frames_per_batch < 1:
+        raise ValueError(f"frames_per_batch must be positive, got {frames_per_batch}")
+    frames_per_batch = -(-frames_per_batch // len(env_fns)) * len(env_fns)  # an equal share each (rounded up,
+    # as each actor's Collector rounds its share up to whole steps of its env, like MultiSyncCollector's workers)
+    require_ray("collector=ray")
+    from torchrl.collectors.distributed import RayCollector  # imports ray: only here
+
+    if os.environ.get("RAY_ADDRESS"):
+        init = {"address": os.environ["RAY_ADDRESS"]}
+    else:  # a Ray on this machine; enough logical CPUs that every actor is placed (the OS shares the cores)
+        init = {"num_cpus": max(os.cpu_count() or 1, len(env_fns))}
+    init.update(include_dashboard=False, log_to_driver=False, logging_level="warning")
+    kwargs = dict(kwargs)
+    collector_kwargs = {"auto_register_policy_transforms": False, **kwargs.pop("collector_kwargs", {})}
+    collector = RayCollector(
+        env_fns, policy, frames_per_batch=frames_per_batch,
+        total_frames=total_frames if total_frames > 0 else sys.maxsize,  # its -1 would collect nothing
+        device=device, init_random_frames=init_random_frames, exploration_type=exploration_type,
+        split_trajs=split_trajs, collector_class=Collector, collector_kwargs=collector_kwargs, sync=True,
+        ray_init_config={**init, **kwargs.pop("ray_init_config", {})},
+        remote_configs=kwargs.pop("remote_configs", {"num_cpus": 1}), **kwargs)
+    if isinstance(policy, nn.Module):
+        collector.update_policy_weights_()  # connects the weight sync; the actors start from these weights
     if seed is not None:
         collector.set_seed(int(seed))
     return collector

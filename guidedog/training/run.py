@@ -20,6 +20,7 @@ from guidedog.algorithms import Algorithm, get_algorithm
 from guidedog.algorithms.common import curriculum_probability
 from guidedog.config import BUDGET_KEYS, ConfigError, apply_overrides, to_dict
 from guidedog.envs import resolve_layout
+from guidedog.errors import require_ray
 from guidedog.logging import make_logger
 from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
 from guidedog.training.envs import EVAL_SEED_OFFSET, build_env, uses_curriculum
@@ -83,6 +84,8 @@ def make_trainer(cfg, algorithm: Algorithm | None = None, hooks: Sequence[Hook] 
     """The trainer of a run (resumed from its checkpoint when ``cfg.resume``) and its locked folder."""
     algorithm = algorithm or get_algorithm(cfg.algorithm)
     layout = resolve_layout(cfg.layout)
+    if cfg.collector == "ray":
+        require_ray("collector=ray")  # before the run folder is made
     folder = open_folder(cfg)
     try:
         torch.manual_seed(cfg.seed)
@@ -101,7 +104,7 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
     hooks (curriculum, records, progress, evaluation, ``user_hooks``, checkpoint, logger, summary); restored from
     the folder's checkpoint when ``cfg.resume``. ``world(num_envs, seed, curriculum, training=False)`` builds the
     env with its transforms: the evaluation and media envs, and (picklable) the workers' envs when
-    ``cfg.num_workers > 1``."""
+    ``cfg.num_workers > 1`` or the Ray actors' envs when ``cfg.collector == "ray"``."""
     if parts.frames_per_batch % cfg.num_envs:
         raise ConfigError(f"frames_per_batch ({parts.frames_per_batch}) must be a multiple of num_envs "
                           f"({cfg.num_envs})")
@@ -125,7 +128,7 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
         SummaryHook(folder.path, info, layout, parts.greedy, cfg.time_limit, media_env),
     ]
     optimizer = getattr(parts, "optimizer", None)
-    if cfg.num_workers > 1:  # each worker process builds its own copy; this one only gave the specs
+    if cfg.num_workers > 1 or cfg.collector == "ray":  # each worker / actor builds its own; this one gave the specs
         env.close()
         env = functools.partial(world, cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
     trainer = Trainer(env, policy, make_updater(family, parts),
@@ -133,7 +136,8 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
                       modules=parts.modules, optimizers={"optimizer": optimizer} if optimizer is not None else {},
                       meta={"algorithm": cfg.algorithm, "layout": layout.name}, run_dir=folder.path,
                       num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None, seed=cfg.seed,
-                      replay_limit_mb=cfg.checkpoint_replay_mb)
+                      replay_limit_mb=cfg.checkpoint_replay_mb, collector=cfg.collector,
+                      num_collectors=cfg.num_collectors)
     if cfg.resume:
         _restore(trainer, folder)
     return trainer

@@ -57,15 +57,17 @@ class Trainer:
     """Runs ``updater`` on batches collected from ``env`` with ``policy`` until ``total_frames`` (or
     ``max_episodes`` finished episodes, or a hook's :meth:`stop`).
 
-    ``env`` is the training env, or a picklable callable that builds it when ``num_workers > 1`` (one
-    :class:`~torchrl.collectors.MultiSyncCollector` process each, weights pushed after every update).
+    ``env`` is the training env, or a picklable callable that builds it when collection is remote: ``num_workers >
+    1`` (one :class:`~torchrl.collectors.MultiSyncCollector` process each) or ``collector="ray"``
+    (``num_collectors`` Ray actors of TorchRL's ``RayCollector``); weights are pushed to them after every update.
     ``modules``/``optimizers`` are what checkpoints hold besides the updater's and hooks' own state.
     """
 
     def __init__(self, env, policy, updater, *, total_frames: int, max_episodes: int = 0,
                  hooks: Sequence[Hook] = (), modules: dict | None = None, optimizers: dict | None = None,
                  meta: dict | None = None, run_dir: str | Path | None = None, num_workers: int = 1,
-                 torch_threads: int | None = 1, seed: int | None = None, replay_limit_mb: float = 1024):
+                 torch_threads: int | None = 1, seed: int | None = None, replay_limit_mb: float = 1024,
+                 collector: str = "local", num_collectors: int = 1):
         self.env, self.policy, self.updater = env, policy, updater
         self.total_frames, self.max_episodes = int(total_frames), int(max_episodes)
         self.hooks = list(hooks)
@@ -76,6 +78,7 @@ class Trainer:
         self.meta = dict(meta or {})
         self.dir = Path(run_dir) if run_dir is not None else None
         self.num_workers, self.torch_threads, self.seed = int(num_workers), torch_threads, seed
+        self.collector_kind, self.num_collectors = collector, int(num_collectors)
         self.frames = 0
         self.episodes = 0
         self.batch: TensorDictBase | None = None
@@ -87,6 +90,11 @@ class Trainer:
         self.replay_limit_mb = replay_limit_mb
         self._last_carrier: TensorDictBase | None = None  # the collector's carried tensordict when it stopped
         self._pending: dict | None = None  # world state and RNGs of a checkpoint, applied once the collector exists
+
+    @property
+    def remote(self) -> bool:
+        """Collection happens in other processes (workers or Ray actors), each with its own env and policy copy."""
+        return self.num_workers > 1 or self.collector_kind == "ray"
 
     # ------------------------------------------------------------------ budget
     @property
@@ -123,7 +131,8 @@ class Trainer:
         self.collector = make_collector(self.env, self.policy, frames_per_batch=fpb, total_frames=whole_batches,
                                         num_workers=self.num_workers,
                                         init_random_frames=self.updater.init_random_frames(self.frames),
-                                        seed=self.seed if self.num_workers > 1 else None)
+                                        seed=self.seed if self.remote else None, collector=self.collector_kind,
+                                        num_collectors=self.num_collectors)
         self._apply_pending()
         try:
             for batch in self.collector:
@@ -134,15 +143,18 @@ class Trainer:
                 self.batch = batch
                 self._call("on_batch", batch)
                 self.metrics = self.updater.update(batch, self.frames)
-                if self.num_workers > 1:
+                if self.remote:
                     self.collector.update_policy_weights_()
                 self._call("on_update")
                 if self.done:
                     break
         finally:
             carrier = getattr(self.collector, "_carrier", None)
-            self._last_carrier = carrier.clone() if carrier is not None and self.num_workers == 1 else None
-            self.collector.shutdown(close_env=self.num_workers > 1)
+            self._last_carrier = carrier.clone() if carrier is not None and not self.remote else None
+            if self.collector_kind == "ray":
+                self.collector.shutdown()  # stops the actors (their envs with them) and a Ray it started
+            else:
+                self.collector.shutdown(close_env=self.num_workers > 1)
             self.collector = None
 
     def _call(self, event: str, *args) -> None:
@@ -156,7 +168,7 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def _world(self):
         """The single-process env's own state holder (the batched guide-dog env under its transforms), or None."""
-        if self.num_workers > 1:
+        if self.remote:
             return None
         base = getattr(self.env, "base_env", self.env)
         return base if hasattr(base, "get_state") else None
