@@ -1,6 +1,7 @@
 """Throughput of the batched TorchRL env against the raw physics limit and a one-env gymnasium loop.
 
     python benchmarks/env_throughput.py [--layout dynamic] [--seconds 4] [--sizes 1 4 16 64]
+        [--mazes N] [--bodies 64 256 --fast-sizes 256 512 1024]
 
 For each num_envs it prints, measured in the same run: macro-steps/s and physics-steps/s of ``make_env`` with
 the flat observation every algorithm reads (``FlatObservation``; random actions through ``env.step``), the raw
@@ -8,7 +9,9 @@ limit (the same compiled world and control tables stepped by
 ``mujoco.batch.Batch.rollout`` with no Python per macro beyond the call), the ratio, the speed-up over the
 gymnasium adapter stepped one env at a time (as a Stable-Baselines3 user would), memory per env, and where
 the time of one batched step goes (physics rollout, forward + LiDAR rays, events/observation maths, TorchRL and
-the flat-observation transform).
+the flat-observation transform). ``--bodies``: the quadruped against the fast body at the same num_envs, in
+one run, and the fast body alone at ``--fast-sizes`` (issue 14's targets: >= 30x, and >= 20,000 macro-steps/s at
+its best num_envs).
 """
 
 from __future__ import annotations
@@ -46,9 +49,11 @@ def bench_raw(sim, seconds: float) -> float:
     rng = np.random.default_rng(0)
     n, t_steps = sim.num_envs, sim.steps_per_macro
     controls = np.zeros((8, n, t_steps, sim.model.nu))
-    for k in range(8):
-        controls[k][:, :, sim.index.robot_ctrl] = sim.tables[rng.integers(0, len(Macro), size=n)]
     sim.reset()
+    qpos = sim.batch.bind("qpos")[:, sim.index.robot_qpos]
+    for k in range(8):
+        actions = rng.integers(0, len(Macro), size=n)
+        controls[k][:, :, sim.index.robot_ctrl] = sim.body.macro(actions, qpos, actions, np.zeros((n, 3)))[0]
     state = {"k": 0}
 
     def macro():
@@ -129,13 +134,49 @@ def bench_mazes(num_envs: int, seconds: float) -> None:
           f"({stream / fixed:.0%}; target >= 90%)")
 
 
+def bench_bodies(layout: str, sizes: list[int], fast_sizes: list[int], seconds: float) -> None:
+    """The quadruped and the fast body through the same TorchRL env (random macros, FlatObservation), in one run:
+    at each of ``sizes`` both, alternating (quadruped, fast, quadruped, fast: the mean of two of each, so a slow
+    spell of this noisy VM does not fall on one body only), then the fast body alone at ``fast_sizes``."""
+
+    def rate(body, n):
+        env = TransformedEnv(make_env(layout, num_envs=n, seed=0, body=body), FlatObservation())
+        try:
+            return bench_env(env, seconds)
+        finally:
+            env.close()
+
+    print(f"\nbodies on {layout}: macro-steps/s through make_env (mean of 2 alternating measurements each)")
+    for n in sizes:
+        quad, fast = [], []
+        for _ in range(2):
+            quad.append(rate("quadruped", n))
+            fast.append(rate("fast", n))
+        q, f = np.mean(quad), np.mean(fast)
+        print(f"  num_envs={n:<5} quadruped {q:8.0f}  fast {f:8.0f}  fast/quadruped {f / q:6.1f}x (target >= 30x)",
+              flush=True)
+    best = 0.0
+    for n in fast_sizes:
+        f = rate("fast", n)
+        best = max(best, f)
+        print(f"  num_envs={n:<5} fast {f:8.0f}", flush=True)
+    print(f"  the fast body's best: {best:.0f} macro-steps/s (target >= 20,000)")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", default="dynamic")
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--mazes", type=int, default=0, help="also a maze per sub-env at this num_envs (0: skip)")
+    parser.add_argument("--bodies", type=int, nargs="*", default=[],
+                        help="only compare the quadruped and the fast body at these num_envs")
+    parser.add_argument("--fast-sizes", type=int, nargs="*", default=[256, 512, 1024])
     args = parser.parse_args()
+    if args.bodies:
+        torch.set_num_threads(1)
+        bench_bodies(args.layout, args.bodies, args.fast_sizes, args.seconds)
+        return
     torch.set_num_threads(1)
     print(f"layout={args.layout}  cores={os.cpu_count()}  {args.seconds:.0f} s per measurement")
     gym_rate = bench_gym(args.layout, args.seconds)

@@ -32,6 +32,8 @@ class EvalConfig(Validated):
     layout: str = option("", "built-in layout name or text-map file (default: the run's own)")
     seed: int = option(-1, "env seed (-1: the run's seed + 20000, streams training never used)")
     num_envs: int = option(25, "robots evaluated at once", minimum=1)
+    body: str = option("", "the walker evaluated: quadruped | fast (default: the run's own)",
+                       choices=("", "quadruped", "fast"))
 
 
 @dataclass
@@ -77,9 +79,10 @@ def cmd_eval(argv: list[str]) -> None:
     run_dir, rest = _run_dir(argv, "eval")
     cfg = _parse(EvalConfig(), rest)
     r = evaluate_run(run_dir, cfg.checkpoint, cfg.episodes, cfg.layout or None, None if cfg.seed < 0 else cfg.seed,
-                     cfg.num_envs)
+                     cfg.num_envs, cfg.body or None)
     rows = [("run", r["run_dir"]), ("algorithm", r["algorithm"]), ("trained on", r["trained_on"]),
-            ("evaluated on", r["layout"]), ("checkpoint", f"{r['checkpoint']} ({r['frames']} frames)"),
+            ("evaluated on", f"{r['layout']} ({r['body']})"),
+            ("checkpoint", f"{r['checkpoint']} ({r['frames']} frames)"),
             ("episodes", r["episodes"]), ("success", f"{r['success_rate']:.1%}"),
             ("collision-free success", f"{r['collision_free_success_rate']:.1%}"), ("SPL", f"{r['spl']:.3f}"),
             ("collisions / episode", f"{r['collisions']:.2f}"), ("falls / episode", f"{r['fell']:.2f}"),

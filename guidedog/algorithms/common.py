@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from guidedog.config import ConfigError, RunConfig, option
+from guidedog.envs.bodies import BODIES
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, resolve_scales
 from guidedog.envs.pedestrians import AVOIDANCE_MODES
 from guidedog.envs.transforms import (
@@ -43,6 +44,10 @@ class NavigationConfig(RunConfig):
     pedestrian_avoidance: str = option("stop", "how pedestrians give way to the dog: stop (the thesis's dynamic "
                                                "world) | sidestep (step aside in a corridor)",
                                        choices=AVOIDANCE_MODES)
+    body: str = option("quadruped", "the walker: quadruped (the physics robot; what results count on) | fast (a box "
+                                    "moved per macro as the quadruped's macros move it, ~50x the experience per "
+                                    "second; evaluate on the quadruped with guidedog eval RUN body=quadruped)",
+                       choices=BODIES)
 
     def __post_init__(self):
         super().__post_init__()

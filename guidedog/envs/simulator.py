@@ -22,6 +22,7 @@ import mujoco.batch
 import numpy as np
 
 from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP
+from guidedog.envs.bodies import make_body
 from guidedog.envs.events import (
     EVENT_KEYS,
     clip_ranges,
@@ -32,10 +33,10 @@ from guidedog.envs.events import (
     obstacle_contact,
     upright_from_quat,
 )
-from guidedog.envs.gait import Macro, control_tables
+from guidedog.envs.gait import Macro
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig
-from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading, yaw_quat
+from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading
 from guidedog.envs.world import LIDAR_GEOMGROUP, World, WorldIndex
 
 # MjData's integration state (mjSTATE_INTEGRATION): mujoco.batch binds these as views of each simulation's state
@@ -116,13 +117,17 @@ class BatchedSimulator:
         randomisation: Randomisation | None = None,
         layouts: Sequence[str | Layout] | Iterator[Layout] | None = None,
         layout_every: int = 1,
+        body: str = "quadruped",
         **options,
     ):
         """``layouts``: a different maze in every sub-env, all in this one batch: a list (each reset draws one
         from the sub-env's stream) or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the
         next), a new one every ``layout_every`` episodes. The world then holds one wall box per grid cell, switched
         on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. Static mazes only:
-        layouts with pedestrians need per-sub-env routes (not yet)."""
+        layouts with pedestrians need per-sub-env routes (not yet).
+
+        ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`): the same world with the walker
+        swapped."""
         if not (isinstance(num_envs, int | np.integer) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if not (isinstance(layout_every, int | np.integer) and layout_every >= 1):
@@ -154,13 +159,13 @@ class BatchedSimulator:
         self.num_envs = int(num_envs)
         self.reset_distribution = reset or ResetDistribution()
         self.randomisation = randomisation or Randomisation()
-        self.world = World(self.layout, self.gait, wall_pool=layouts is not None)
+        self.body = make_body(body, self.gait)
+        self.world = World(self.layout, self.gait, wall_pool=layouts is not None, body=self.body)
         self.model = self.world.compile()
         self.index = WorldIndex.from_world(self.world, self.model)
         threads = num_threads if num_threads is not None else min(self.num_envs, os.cpu_count() or 1)
         self.batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=threads)
-        self.tables = control_tables(self.gait)
-        self.steps_per_macro = self.gait.steps_per_macro
+        self.steps_per_macro = self.body.steps_per_macro
         self._episodes: OrderedDict[tuple[int, tuple[int, int]], EpisodeLayout] = OrderedDict()  # LRU, per maze+goal
         self._goal_candidates: dict[int, np.ndarray] = {}
         base = self._episode_layout(self.layout, self.layout.goal)
@@ -180,6 +185,9 @@ class BatchedSimulator:
         self.start_probability = np.zeros(n)  # the curriculum probability each sub-env's episode started with
         self.ped_targets = np.zeros((n, p), dtype=np.int64)
         self.ped_speeds = np.zeros((n, p))
+        self.previous_action = np.full(n, int(Macro.WAIT), dtype=np.int64)  # what the fast body's model conditions on
+        # the fast body's per-macro noise, drawn at reset for the whole episode (one draw per sub-env, not per step)
+        self._body_noise = np.zeros((n, self.events_cfg.time_limit if self.body.noisy else 1, 3))
         self._base_friction = self.model.geom_friction.copy()
         self._control = np.zeros((n, self.steps_per_macro, self.model.nu))
         self._obs: dict[str, np.ndarray] = {}
@@ -242,7 +250,7 @@ class BatchedSimulator:
             self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
             xy, yaw = self._sample_start(self.rngs[i], positions[0], self.start_probability[i],
                                          self.episode_layouts[i])
-            self._qpos[i, idx.robot_qpos] = np.concatenate([xy, [self.world.robot.standing_height], yaw_quat(yaw)])
+            self._qpos[i, idx.robot_qpos] = self.body.standing_qpos(xy, yaw, self.world.robot.standing_height)
             self._qvel[i, idx.robot_qvel] = 0.0
             if self.world.routes.count:
                 if self.randomisation.pedestrian_speed is not None:
@@ -253,12 +261,15 @@ class BatchedSimulator:
             if self.randomisation.friction is not None:
                 friction = self.batch.expand("geom_friction")
                 friction[i] = self._base_friction * [self.rngs[i].uniform(*self.randomisation.friction), 1, 1]
+            if self.body.noisy:
+                self._body_noise[i] = self.rngs[i].standard_normal(self._body_noise.shape[1:])
         self._ctrl[ids] = 0.0
         settle = np.zeros((len(ids), self.steps_per_macro, self.model.nu))
-        settle[:, :, idx.robot_ctrl] = self.tables[Macro.WAIT]
+        settle[:, :, idx.robot_ctrl] = self.body.wait_controls()
         for _ in range(SETTLE_MACROS):
             self.batch.rollout(self.steps_per_macro, control=settle, record=(), ids=ids)
         self.steps[ids] = 0
+        self.previous_action[ids] = Macro.WAIT
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))
         return self.observation()
 
@@ -359,7 +370,7 @@ class BatchedSimulator:
     def place_robot(self, ids, xy, yaw: float) -> None:
         """Teleport robots ``ids`` to ``xy`` facing ``yaw`` (standing height, zero velocity), mid-episode."""
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        pose = np.concatenate([np.asarray(xy, float), [self.world.robot.standing_height], yaw_quat(yaw)])
+        pose = self.body.standing_qpos(xy, yaw, self.world.robot.standing_height)
         self._qpos[np.ix_(ids, np.arange(self.index.robot_qpos.start, self.index.robot_qpos.stop))] = pose
         self._qvel[np.ix_(ids, np.arange(self.index.robot_qvel.start, self.index.robot_qvel.stop))] = 0.0
 
@@ -377,7 +388,12 @@ class BatchedSimulator:
             raise ValueError(f"actions must be macro indices in [0, {len(Macro)}), got {actions}")
         idx = self.index
         control = self._control
-        control[:, :, idx.robot_ctrl] = self.tables[actions]
+        noise = self._body_noise[np.arange(self.num_envs), np.minimum(self.steps, self._body_noise.shape[1] - 1)]
+        control[:, :, idx.robot_ctrl], velocity = self.body.macro(actions, self._qpos[:, idx.robot_qpos],
+                                                                  self.previous_action, noise)
+        if velocity is not None:
+            self._qvel[:, idx.robot_qvel] = velocity
+        self.previous_action[:] = actions
         if self.world.routes.count:
             positions = self._qpos[:, idx.ped_qpos]
             vel, self.ped_targets = self.world.routes.commands(positions, self.ped_targets, self.ped_speeds,
@@ -408,7 +424,7 @@ class BatchedSimulator:
         with self._timed("forward"):
             self.batch.forward(ids)
         qpos = self._qpos[ids]
-        xy, quat = qpos[:, idx.robot_qpos][:, :2], qpos[:, idx.robot_qpos][:, 3:7]
+        xy, quat = self.body.pose(qpos[:, idx.robot_qpos])
         heading = heading_from_quat(quat)
         upright = upright_from_quat(quat)
         goal_xy = self._goal_xy[ids]
@@ -501,6 +517,7 @@ class BatchedSimulator:
             "goals": [tuple(int(v) for v in e.layout.goal) for e in self.episode_layouts],
             "mazes": [e.maze.to_text() for e in self.episode_layouts] if self.world.wall_pool else None,
             "episodes_on_layout": self.episodes_on_layout.copy(),
+            "previous_action": self.previous_action.copy(), "body_noise": self._body_noise.copy(),
         }
         if self.randomisation.friction is not None:
             state["friction"] = self.batch.expand("geom_friction").copy()
@@ -525,6 +542,8 @@ class BatchedSimulator:
             for i, text in enumerate(mazes):
                 if text != self.episode_layouts[i].maze.to_text():
                     self.set_maze(i, Layout.from_text(text, shape=self.layout.shape, cell_size=self.layout.cell_size))
+        if "previous_action" in state:
+            self.previous_action[:], self._body_noise[...] = state["previous_action"], state["body_noise"]
         if "episodes_on_layout" in state:
             self.episodes_on_layout[:] = state["episodes_on_layout"]
         for i, goal in enumerate(state.get("goals", [])):

@@ -16,6 +16,7 @@ from dm_control import composer
 from dm_control.composer.observation import observable
 from dm_env import specs
 
+from guidedog.envs.bodies import yaw_quat
 from guidedog.envs.events import (
     EVENT_KEYS,
     WORLD_OPTION_PREFIX,
@@ -27,7 +28,7 @@ from guidedog.envs.events import (
     obstacle_contact,
     upright_from_quat,
 )
-from guidedog.envs.gait import GaitConfig, Macro, control_tables
+from guidedog.envs.gait import GaitConfig, Macro
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig, cast_lidar
 from guidedog.envs.pedestrians import CrowdConfig
@@ -43,12 +44,9 @@ def start_heading(layout: Layout) -> float:
     return float(np.arctan2(-(r1 - r0), c1 - c0))
 
 
-def yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-
-
 class Navigate(composer.Task):
-    """Walk the quadruped from the layout's start to its goal past walls and pedestrians."""
+    """Walk the robot (the quadruped, or ``body="fast"``) from the layout's start to its goal past walls and
+    pedestrians."""
 
     def __init__(
         self,
@@ -60,23 +58,27 @@ class Navigate(composer.Task):
         crowd: CrowdConfig | None = None,
         camera: bool = False,
         camera_size: tuple[int, int] = (64, 64),
+        body: str = "quadruped",
     ):
-        self._world = World(layout, gait)
+        self._world = World(layout, gait, body=body)
+        self._body = self._world.body
         self._layout = layout
         self._gait = self._world.gait
         self._events_cfg = events or EventConfig()
         self._lidar_cfg = lidar or LidarConfig()
         self._reward_fn = reward or ThesisReward()
         self._crowd = crowd or CrowdConfig()
-        self._tables = control_tables(self._gait)
-        self._steps_per_macro = self._gait.steps_per_macro
-        self.set_timesteps(control_timestep=self._gait.macro_duration, physics_timestep=self._gait.timestep)
+        self._steps_per_macro = self._body.steps_per_macro
+        self.set_timesteps(control_timestep=self._gait.macro_duration, physics_timestep=self._body.timestep)
         self._index: WorldIndex | None = None
         self._start_yaw = start_heading(layout)
         self._start_geodesic = float(layout.geodesic_distance(layout.start_xy))
         self._contacts = np.zeros((self._steps_per_macro, 0))
         self._ped_targets = np.zeros((1, self._world.routes.count), dtype=np.int64)
         self._ped_speeds = np.zeros((1, self._world.routes.count))
+        self._previous = np.array([int(Macro.WAIT)])
+        self._noise = np.zeros((self._events_cfg.time_limit if self._body.noisy else 1, 3))
+        self._controls = np.zeros((self._steps_per_macro, 0))
         self._build_observables(camera, camera_size)
 
     # ------------------------------------------------------------------ composition
@@ -101,8 +103,9 @@ class Navigate(composer.Task):
         return self._lidar_cfg
 
     @property
-    def control_tables(self) -> np.ndarray:
-        return self._tables
+    def body(self):
+        """The walker's driver (:mod:`guidedog.envs.bodies`)."""
+        return self._body
 
     def action_spec(self, physics):
         return specs.DiscreteArray(len(Macro), name="macro")
@@ -140,6 +143,9 @@ class Navigate(composer.Task):
             data.qpos[idx.ped_qpos] = positions[0]
             data.qvel[idx.ped_qvel] = 0.0
             data.ctrl[idx.ped_ctrl] = 0.0
+        if self._body.noisy:
+            self._noise = random_state.standard_normal(self._noise.shape)
+        self._previous[:] = Macro.WAIT
         self._settle(physics)
         self._compute_observation(physics.model.ptr, data, collided=np.zeros(1, bool))
 
@@ -163,16 +169,22 @@ class Navigate(composer.Task):
     def _set_robot_pose(self, physics, xy, quat):
         idx, data = self._index, physics.data.ptr
         quat = np.asarray(quat, float)
-        data.qpos[idx.robot_qpos] = np.concatenate([np.asarray(xy, float), [self._world.robot.standing_height],
-                                                    quat / np.linalg.norm(quat)])
+        quat = quat / np.linalg.norm(quat)
+        if self._body.free_joint:
+            data.qpos[idx.robot_qpos] = np.concatenate([np.asarray(xy, float), [self._world.robot.standing_height],
+                                                        quat])
+        else:
+            data.qpos[idx.robot_qpos] = self._body.standing_qpos(xy, float(heading_from_quat(quat)),
+                                                                 self._world.robot.standing_height)
         data.qvel[idx.robot_qvel] = 0.0
 
     def _settle(self, physics):
         """Wait macros outside composer's substep loop, so the first decision starts from a settled stance."""
         idx, model, data = self._index, physics.model.ptr, physics.data.ptr
+        wait = self._body.wait_controls()
         for _ in range(SETTLE_MACROS):
             for k in range(self._steps_per_macro):
-                data.ctrl[idx.robot_ctrl] = self._tables[Macro.WAIT, k]
+                data.ctrl[idx.robot_ctrl] = wait[k]
                 mujoco.mj_step(model, data)
 
     def _pedestrian_commands(self, data):
@@ -193,10 +205,18 @@ class Navigate(composer.Task):
         self._action = action
         self._substep = 0
         self._contacts = np.zeros((self._steps_per_macro, len(self._index.contact_rows)))
-        self._pedestrian_commands(physics.data.ptr)
+        data, idx = physics.data.ptr, self._index
+        noise = self._noise[min(self._steps, len(self._noise) - 1)][None]
+        controls, velocity = self._body.macro(np.array([action]), data.qpos[idx.robot_qpos][None], self._previous,
+                                              noise)
+        self._controls = controls[0]
+        if velocity is not None:
+            data.qvel[idx.robot_qvel] = velocity[0]
+        self._previous[:] = action
+        self._pedestrian_commands(data)
 
     def before_substep(self, physics, action, random_state):
-        physics.data.ptr.ctrl[self._index.robot_ctrl] = self._tables[self._action, self._substep]
+        physics.data.ptr.ctrl[self._index.robot_ctrl] = self._controls[self._substep]
 
     def after_substep(self, physics, random_state):
         idx = self._index
@@ -213,8 +233,8 @@ class Navigate(composer.Task):
         """Observation and events from the state at the end of a macro (shared maths, batch of one)."""
         idx = self._index
         mujoco.mj_forward(model, data)
-        qpos = data.qpos[idx.robot_qpos]
-        xy, quat = qpos[None, :2], qpos[None, 3:7]
+        xy, quat = self._body.pose(data.qpos[idx.robot_qpos][None])
+        xy = xy.copy()
         heading = heading_from_quat(quat)
         upright = upright_from_quat(quat)
         events = detect_events(xy, upright, collided, np.array([self._steps]), self._layout.goal_xy,
@@ -279,14 +299,16 @@ def split_options(options: Mapping) -> dict:
     return {group: cls(**grouped.get(cls, {})) for group, cls in _OPTION_GROUPS.items()} | extra
 
 
-def load(layout: str | Layout = "simple", seed: int | None = 0, **options) -> composer.Environment:
+def load(layout: str | Layout = "simple", seed: int | None = 0, body: str = "quadruped",
+         **options) -> composer.Environment:
     """The guide-dog world as a ``dm_env.Environment`` (a composer environment).
 
     ``layout``: a built-in name, a path, map text or a :class:`Layout`. ``seed`` fixes the pedestrians' speeds
     and phases. ``options`` are fields of :class:`GaitConfig`, :class:`EventConfig`, :class:`LidarConfig`,
     :class:`CrowdConfig` and :class:`ThesisReward` (its fields prefixed ``thesis_``), e.g. ``time_limit=300``,
     ``num_beams=64``, ``thesis_goal=50``, plus ``camera=True`` for the egocentric camera observation.
+    ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`).
     """
-    task = Navigate(resolve_layout(layout), **split_options(options))
+    task = Navigate(resolve_layout(layout), body=body, **split_options(options))
     return composer.Environment(task, random_state=seed, legacy_step=False, strip_singleton_obs_buffer_dim=True,
                                 raise_exception_on_physics_error=False)

@@ -14,10 +14,10 @@ import numpy as np
 from dm_control import mjcf
 
 from guidedog.envs.arena import OBSTACLE_GROUP, MazeArena
+from guidedog.envs.bodies import FastBodyDriver, QuadrupedBody, make_body
 from guidedog.envs.gait import GaitConfig
 from guidedog.envs.layout import Layout
 from guidedog.envs.pedestrians import Pedestrian, PedestrianRoutes
-from guidedog.envs.robot import Quadruped
 
 
 class World:
@@ -28,13 +28,23 @@ class World:
     included: walking head-on into a wall, the toes are often the only geoms that touch it.
     """
 
-    def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: bool = False):
+    def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: bool = False,
+                 body: str | QuadrupedBody | FastBodyDriver = "quadruped"):
+        """``body``: "quadruped" (default), "fast", or a body object of :mod:`guidedog.envs.bodies`."""
         self.layout = layout
         self.gait = gait or GaitConfig()
         self.wall_pool = wall_pool
-        self.arena = MazeArena(layout, timestep=self.gait.timestep, wall_pool=wall_pool)
-        self.robot = Quadruped()
-        self.arena.add_free_entity(self.robot)
+        self.body = make_body(body, self.gait) if isinstance(body, str) else body
+        self.arena = MazeArena(layout, timestep=self.body.timestep, wall_pool=wall_pool)
+        self.robot = self.body.entity()
+        if self.body.free_joint:
+            self.arena.add_free_entity(self.robot)
+        else:  # planar joints place it; implicit integration keeps its and the pedestrians' actuators stable
+            self.arena.attach(self.robot)
+            option = self.arena.mjcf_model.option
+            option.integrator = "implicitfast"
+            option.noslip_iterations = 0  # noslip serves the quadruped's feet; nothing here touches the floor
+            self.arena.floor.contype = self.arena.floor.conaffinity = 0  # so the floor needs no collision tests
         self.routes = PedestrianRoutes(layout)
         self.pedestrians = [Pedestrian(name=f"ped{i}") for i in range(self.routes.count)]
         for ped in self.pedestrians:
@@ -59,9 +69,9 @@ class World:
 class WorldIndex:
     """Where each quantity lives in a compiled world model, looked up by name."""
 
-    robot_qpos: slice  # free joint: x y z qw qx qy qz
-    robot_qvel: slice  # free joint: vx vy vz wx wy wz (world frame linear, local angular)
-    robot_ctrl: np.ndarray  # actuator ids of the 12 robot motors
+    robot_qpos: slice  # quadruped's free joint: x y z qw qx qy qz; fast body's planar joints: x y yaw
+    robot_qvel: slice  # free joint: vx vy vz wx wy wz (world frame linear, local angular); planar: vx vy wz
+    robot_ctrl: np.ndarray  # actuator ids of the robot's motors (the quadruped's 12, the fast body's 3)
     ped_qpos: np.ndarray  # (P, 2) qpos addresses of each pedestrian's x, y slide joints
     ped_qvel: np.ndarray  # (P, 2)
     ped_ctrl: np.ndarray  # (P, 2) actuator ids
@@ -75,9 +85,13 @@ class WorldIndex:
     @classmethod
     def from_world(cls, world: World, model: mujoco.MjModel) -> WorldIndex:
         physics_names = _FullNames(world)
-        jnt = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, physics_names.robot_freejoint)
-        robot_qpos = slice(model.jnt_qposadr[jnt], model.jnt_qposadr[jnt] + 7)
-        robot_qvel = slice(model.jnt_dofadr[jnt], model.jnt_dofadr[jnt] + 6)
+        joints = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in physics_names.robot_joints]
+        qadr, dadr = model.jnt_qposadr[joints], model.jnt_dofadr[joints]
+        nq, nv = (7, 6) if len(joints) == 1 else (len(joints), len(joints))  # a free joint, or 1-dof joints
+        if len(joints) > 1 and not (np.all(np.diff(qadr) == 1) and np.all(np.diff(dadr) == 1)):
+            raise ValueError("the robot's joints must be consecutive in qpos")
+        robot_qpos = slice(qadr[0], qadr[0] + nq)
+        robot_qvel = slice(dadr[0], dadr[0] + nv)
         robot_ctrl = np.array([_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in physics_names.robot_actuators])
         joint, actuator = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR
         ped_j = np.array([[_id(model, joint, n) for n in pair] for pair in physics_names.ped_joints],
@@ -118,8 +132,11 @@ class _FullNames:
 
     def __init__(self, world: World):
         robot = world.robot
-        frame = world.arena.mjcf_model.find("attachment_frame", robot.mjcf_model.model)
-        self.robot_freejoint = frame.freejoint.full_identifier
+        if world.body.free_joint:
+            frame = world.arena.mjcf_model.find("attachment_frame", robot.mjcf_model.model)
+            self.robot_joints = [frame.freejoint.full_identifier]
+        else:
+            self.robot_joints = [j.full_identifier for j in robot.joints]
         self.robot_actuators = [a.full_identifier for a in robot.actuators]
         self.torso = robot.root_body.full_identifier
         self.imu_site = robot.imu_site.full_identifier

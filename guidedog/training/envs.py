@@ -15,7 +15,7 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     """``make_env`` options of a run's env: curriculum starts (training only, at the schedule's frame-0
     probability, on the cells ``curriculum_cells`` names), ``train_time_limit`` for training episodes
     (evaluation episodes always get the full ``time_limit``), random goals (``goal=random``, training only:
-    evaluation keeps the layout's goal) and how pedestrians give way."""
+    evaluation keeps the layout's goal), how pedestrians give way and which body walks."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
     reset = {}
@@ -24,7 +24,8 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     if training and cfg.goal == "random":
         reset.update(goal="random", min_goal_distance=cfg.min_goal_distance)
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
-    return {"time_limit": time_limit, "reset": reset or None, "pedestrian_avoidance": cfg.pedestrian_avoidance}
+    return {"time_limit": time_limit, "reset": reset or None, "pedestrian_avoidance": cfg.pedestrian_avoidance,
+            "body": cfg.body}
 
 
 def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,10 +90,11 @@ class LoadedRun:
 
 
 def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
-             num_envs: int = 1) -> LoadedRun:
+             num_envs: int = 1, body: str | None = None) -> LoadedRun:
     """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
-    saw) and parts from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed``
-    defaults to the run's seed + 20000: streams no training or periodic evaluation used."""
+    saw; with ``body``, default the run's own, e.g. the quadruped for a policy trained on the fast body) and parts
+    from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed`` defaults to the run's
+    seed + 20000: streams no training or periodic evaluation used."""
     folder = RunFolder(run_dir)
     if not folder.config_path.is_file():
         raise RunFolderError(f"{str(run_dir)!r} is not a run folder (no config.json)")
@@ -100,6 +102,8 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
         raise ValueError(f"checkpoint must be 'last' or 'best', got {checkpoint!r}")
     algorithm = get_algorithm(json.loads(folder.config_path.read_text()).get("algorithm", ""))
     cfg = folder.read_config(algorithm.config_cls)
+    if body:
+        cfg = dataclasses.replace(cfg, body=body)
     world = resolve_layout(layout or cfg.layout)
     seed = cfg.seed + 2 * EVAL_SEED_OFFSET if seed is None else int(seed)
     env = build_env(cfg, algorithm, world, num_envs, seed, curriculum=False)
@@ -114,20 +118,22 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
 
 
 def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 100, layout: str | None = None,
-                 seed: int | None = None, num_envs: int = 25) -> dict:
+                 seed: int | None = None, num_envs: int = 25, body: str | None = None) -> dict:
     """``episodes`` greedy episodes from the fixed start of a run's restored policy (see :func:`load_run`);
-    the result is also written to ``<run_dir>/eval/<layout>_<checkpoint>_s<seed>.json``."""
+    the result is also written to ``<run_dir>/eval/<layout>_<checkpoint>_s<seed>.json`` (``<layout>_fast_...``
+    when the fast body walked)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs))
+    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs), body)
     try:
         result = evaluate(run.env, run.parts.greedy, episodes, run.layout.shortest_path_length())
     finally:
         run.env.close()
     result = {"run_dir": str(run_dir), "algorithm": run.cfg.algorithm, "trained_on": run.cfg.layout,
-              "layout": run.layout.name, "checkpoint": checkpoint, "frames": run.state["counters"]["frames"],
-              "seed": run.seed, **result}
-    out = Path(run_dir) / "eval" / f"{run.layout.name}_{checkpoint}_s{run.seed}.json"
+              "layout": run.layout.name, "body": run.cfg.body, "checkpoint": checkpoint,
+              "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
+    tag = "" if run.cfg.body == "quadruped" else f"_{run.cfg.body}"
+    out = Path(run_dir) / "eval" / f"{run.layout.name}{tag}_{checkpoint}_s{run.seed}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
     result["json"] = str(out)

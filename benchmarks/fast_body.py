@@ -1,0 +1,170 @@
+"""Calibrate the fast body against the quadruped, and check it (issue 14, part 3).
+
+Both bodies run in the same world code (``BatchedSimulator(body=...)``) on an open 30 x 30 m floor, far from its
+walls, playing the same random macro sequences. Per (previous macro, macro), the macro's forward displacement,
+lateral displacement and yaw change in the frame of its start are averaged.
+
+- ``--fit``: prints the quadruped's means and standard deviations as the Python arrays ``_MEAN`` / ``_STD`` of
+  ``guidedog/envs/fast_body.py`` (paste them there).
+- the check (always): mean forward displacement and mean yaw change of every (previous, macro) pair of the fast
+  body within 5% of the quadruped's (pairs whose quadruped mean is under 1 cm or 1 degree are compared in
+  absolute terms: within 5 mm / 0.5 degree), and the scripted A* follower's median steps to the goal on
+  ``simple`` and ``dynamic`` within 10% between the bodies (``--episodes`` seeds each).
+
+Prints PASS/FAIL per figure and exits non-zero if any fails.
+
+    .venv/bin/python benchmarks/fast_body.py [--fit] [--sims 256] [--macros 60] [--episodes 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # dm_control probes a GL backend on import
+
+import numpy as np  # noqa: E402
+
+import guidedog.envs as ge  # noqa: E402
+from guidedog.envs import Layout, Macro  # noqa: E402
+
+OPEN_SIZE = 60  # cells of 0.5 m: a 30 m square, the robots start at its centre, 15 m from any wall
+RESULTS: list[bool] = []
+
+
+def open_floor() -> Layout:
+    rows = ["#" * OPEN_SIZE] + ["#" + "." * (OPEN_SIZE - 2) + "#"] * (OPEN_SIZE - 2) + ["#" * OPEN_SIZE]
+    mid = OPEN_SIZE // 2
+    rows[mid] = rows[mid][:mid] + "S" + rows[mid][mid + 1:]
+    rows[mid + 4] = rows[mid + 4][:mid] + "G" + rows[mid + 4][mid + 1:]
+    return Layout.from_text("\n".join(rows), shape=(OPEN_SIZE, OPEN_SIZE), name="open_floor")
+
+
+def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Play ``actions`` (sims, macros) from the open floor's start; returns (sims, macros, 3) forward, lateral,
+    yaw change of each macro in its start frame."""
+    sims, macros = actions.shape
+    sim = ge.BatchedSimulator(open_floor(), num_envs=sims, seed=seed, body=body, time_limit=macros + 1)
+    obs = sim.reset()
+    moves = np.zeros((sims, macros, 3))
+    for k in range(macros):
+        xy0, yaw0 = obs["gps"], np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+        obs = sim.step(actions[:, k])
+        if obs["collision"].any() or obs["fell"].any():
+            raise RuntimeError(f"{body}: a robot collided or fell on the open floor at macro {k}")
+        d = obs["gps"] - xy0
+        c, s = np.cos(yaw0), np.sin(yaw0)
+        yaw1 = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+        moves[:, k] = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
+                                np.angle(np.exp(1j * (yaw1 - yaw0)))], axis=-1)
+    return moves
+
+
+def pair_stats(actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, std and count of each (previous, macro) pair; the first macro's previous is WAIT (the settle)."""
+    previous = np.concatenate([np.full((len(actions), 1), int(Macro.WAIT)), actions[:, :-1]], axis=1)
+    mean, std, count = np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.zeros((4, 4), dtype=int)
+    for p in range(4):
+        for a in range(4):
+            sel = moves[(previous == p) & (actions == a)]
+            count[p, a] = len(sel)
+            if len(sel):
+                mean[p, a], std[p, a] = sel.mean(axis=0), sel.std(axis=0)
+    return mean, std, count
+
+
+def report(name: str, value: float, unit: str, ok: bool | None, target: str = "") -> None:
+    verdict = "" if ok is None else ("PASS" if ok else "FAIL")
+    if ok is not None:
+        RESULTS.append(bool(ok))
+    print(f"  {name:<58s} {value:>9.4f} {unit:<6s} {target:<16s} {verdict}")
+
+
+def literal(name: str, array: np.ndarray) -> str:
+    """``array`` (4, 4, 3) as Python source, two (previous, macro) cells a line."""
+    def cells(row):
+        return ", ".join("[" + ", ".join(f"{v:.5f}" for v in cell) + "]" for cell in row)
+
+    rows = ",\n".join(f"    [{cells(row[:2])},\n     {cells(row[2:])}]" for row in array)
+    return f"{name} = np.array([\n{rows},\n])"
+
+
+def follower_steps(body: str, layout: str, episodes: int, **options) -> tuple[float, float, float]:
+    """The A* route follower from the fixed start, ``episodes`` seeds at once: median steps of the episodes that
+    reached the goal, success rate, collisions per episode."""
+    sim = ge.BatchedSimulator(layout, num_envs=episodes, seed=0, body=body, **options)
+    follower = ge.RouteFollower(sim.layout)
+    obs = sim.reset()
+    done = np.zeros(episodes, dtype=bool)
+    steps = np.full(episodes, np.nan)
+    collisions = np.zeros(episodes)
+    reached = np.zeros(episodes, dtype=bool)
+    for t in range(sim.events_cfg.time_limit):
+        heading = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+        obs = sim.step(follower(obs["gps"], heading))
+        collisions += obs["collision"][:, 0] & ~done
+        new = (obs["terminated"][:, 0] | obs["truncated"][:, 0]) & ~done
+        reached |= new & obs["reached_goal"][:, 0]
+        steps[new & obs["reached_goal"][:, 0]] = t + 1
+        done |= new
+        if done.all():
+            break
+    return float(np.nanmedian(steps)) if reached.any() else float("nan"), reached.mean(), collisions.mean()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--fit", action="store_true", help="print the fitted motion model to paste")
+    parser.add_argument("--sims", type=int, default=256)
+    parser.add_argument("--macros", type=int, default=60)
+    parser.add_argument("--episodes", type=int, default=16)
+    args = parser.parse_args(argv)
+
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, 4, size=(args.sims, args.macros))
+    t0 = time.perf_counter()
+    quad = macro_moves("quadruped", actions)
+    print(f"quadruped: {args.sims} x {args.macros} random macros on an open floor ({time.perf_counter() - t0:.0f} s)")
+    q_mean, q_std, count = pair_stats(actions, quad)
+    if args.fit:
+        print("# python benchmarks/fast_body.py --fit " + f"--sims {args.sims} --macros {args.macros}")
+        print(literal("_MEAN", q_mean))
+        print(literal("_STD", q_std))
+    fast = macro_moves("fast", actions)
+    f_mean, f_std, _ = pair_stats(actions, fast)
+
+    print("\nper (previous, macro): mean forward [m] and yaw [deg], quadruped -> fast (target: within 5%)")
+    for p in Macro:
+        for a in Macro:
+            for axis, unit, floor, scale in ((0, "m", 0.01, 1.0), (2, "deg", np.radians(1), 180 / np.pi)):
+                q, f = q_mean[p, a, axis], f_mean[p, a, axis]
+                if abs(q) >= floor:
+                    ratio = f / q
+                    report(f"{p.name}->{a.name} {'forward' if axis == 0 else 'yaw'} fast/quadruped", ratio, "",
+                           abs(ratio - 1) <= 0.05, "0.95-1.05")
+                else:
+                    tol = 0.005 if axis == 0 else np.radians(0.5)
+                    report(f"{p.name}->{a.name} {'forward' if axis == 0 else 'yaw'} |fast - quadruped|",
+                           abs(f - q) * scale, unit, abs(f - q) <= tol, f"<= {tol * scale:.3g} {unit}")
+    print("\nspread (std) of forward / lateral / yaw per macro, mean over pairs, quadruped -> fast:")
+    for axis, name in enumerate(("forward", "lateral", "yaw")):
+        print(f"  {name:<8s} {q_std[..., axis].mean():.5f} -> {f_std[..., axis].mean():.5f}")
+    print(f"  samples per pair: {count.min()}-{count.max()}")
+
+    print("\nscripted A* follower from the fixed start (target: median steps within 10%)")
+    for layout, options in (("simple", {}), ("dynamic", {}), ("dynamic", {"pedestrian_avoidance": "sidestep"})):
+        q_steps, q_success, q_coll = follower_steps("quadruped", layout, args.episodes, **options)
+        f_steps, f_success, f_coll = follower_steps("fast", layout, args.episodes, **options)
+        name = layout + (" (sidestep)" if options else "")
+        print(f"  {name}: quadruped {q_steps:.0f} steps, success {q_success:.0%}, {q_coll:.1f} collisions/ep; "
+              f"fast {f_steps:.0f} steps, success {f_success:.0%}, {f_coll:.1f} collisions/ep")
+        report(f"{name} follower median steps fast/quadruped", f_steps / q_steps, "",
+               abs(f_steps / q_steps - 1) <= 0.10 if not options else None, "0.90-1.10" if not options else "")
+    print(f"\n{sum(RESULTS)}/{len(RESULTS)} PASS")
+    return 0 if all(RESULTS) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

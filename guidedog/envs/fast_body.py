@@ -1,0 +1,191 @@
+"""The fast body: a box on planar joints that moves, per macro, as the quadruped's macro moves it.
+
+Why: the quadruped's trot is 60 physics steps of 12 servos a macro; learning to navigate unseen mazes needs
+tens of millions of macro-steps. The fast body keeps everything else of the world (arena, pedestrians, LiDAR,
+contact sensors, events, rewards) and swaps the walker, as dm_control's locomotion tasks swap walkers, for a
+footprint-sized box on slide-x, slide-y and hinge-z joints driven by velocity actuators, 3 physics steps a
+macro. What a macro does comes from a model fitted on the quadruped (:class:`FastMotion`): the mean and spread
+of the forward displacement, lateral drift and yaw change of each macro, conditioned on the previous macro
+(forward-after-forward differs from forward-after-turn). Collisions are real MuJoCo contacts of the box with
+walls and pedestrians, the LiDAR the same ray cast from the same height.
+
+Geometry (measured on the quadruped by ``benchmarks/fast_body.py``): standing, the toe spheres' outer edges
+lie 0.149 m from the torso's centre along x and y (0.157 m at most while walking), the torso's centre 0.147 m
+above the floor (0.147-0.165 m walking); total mass 1.674 kg. The box is 0.30 x 0.30 m, from 2 cm above the
+floor (no floor contact, so nothing but walls and people slow it) to the torso's top, its centre at 0.15 m.
+The fast body has no feet: its touch sensors exist (same keys) and read 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from dm_control import composer, mjcf
+
+from guidedog.envs.gait import Macro
+from guidedog.envs.robot import LEGS, ROBOT_GEOM_GROUP
+
+HALF_EXTENT = 0.15  # metres: the standing quadruped's toe edges from its centre, along x and along y
+TORSO_HEIGHT = 0.15  # metres: the standing quadruped's torso centre above the floor (the LiDAR's origin)
+TOP = 0.20  # metres: the quadruped torso's top while standing
+MASS = 1.674  # kg: the quadruped's
+SUBSTEPS = 4  # physics steps a macro (75 ms each at the default 0.3 s macro); see the module docstring
+RESPONSE = 200.0  # 1/s: velocity actuator gain per unit inertia; the implicit integrator keeps it stable
+PUSH = 4.0  # N: the actuators' force limit (torque: PUSH x HALF_EXTENT): the quadruped trotting into a wall pushes it
+# with 4.3 N on average (13.9 N at most), so the fast body holds its velocity against people and walls no harder
+# than the legs can (in free space holding a velocity needs no force)
+
+
+# Fitted by ``python benchmarks/fast_body.py --fit`` (the quadruped, default gait, 5 ms, flat floor, 512 random
+# macro sequences of 60): per (previous macro, macro), the mean and standard deviation of the macro's forward
+# displacement (m), lateral displacement (m, +left) and yaw change (rad), in the frame of the macro's start.
+# Rows: previous macro; columns: macro; both in Macro order (FORWARD, TURN_LEFT, TURN_RIGHT, WAIT).
+_MEAN = np.array([
+    [[0.08538, -0.00128, -0.00192], [0.02771, -0.00401, 0.35912],
+     [0.03318, 0.00257, -0.34939], [0.01108, -0.00043, 0.01972]],
+    [[0.05108, 0.00401, 0.11432], [0.00009, 0.00023, 0.47336],
+     [0.00056, 0.00023, -0.25981], [0.00008, 0.00015, 0.04303]],
+    [[0.05062, -0.00609, -0.09192], [-0.00027, -0.00024, 0.25934],
+     [0.00007, -0.00014, -0.47530], [0.00021, -0.00045, -0.04314]],
+    [[0.05016, -0.00048, -0.00797], [0.00195, 0.00032, 0.35729],
+     [0.00282, -0.00000, -0.36455], [0.00035, -0.00003, -0.00027]],
+])
+_STD = np.array([
+    [[0.00256, 0.00169, 0.00520], [0.00179, 0.00204, 0.00574],
+     [0.00170, 0.00201, 0.00734], [0.00151, 0.00243, 0.00561]],
+    [[0.00126, 0.00101, 0.00579], [0.00081, 0.00086, 0.00562],
+     [0.00085, 0.00066, 0.00336], [0.00065, 0.00080, 0.00343]],
+    [[0.00128, 0.00113, 0.00532], [0.00059, 0.00092, 0.00404],
+     [0.00079, 0.00084, 0.00400], [0.00080, 0.00088, 0.00362]],
+    [[0.00461, 0.00299, 0.04058], [0.00299, 0.00128, 0.03876],
+     [0.00426, 0.00081, 0.03778], [0.00085, 0.00043, 0.00769]],
+])
+
+
+@dataclass(frozen=True)
+class FastMotion:
+    """What each macro does to the body: ``mean[prev, macro]`` and ``std[prev, macro]`` of (forward, lateral,
+    yaw) per macro, in the macro's start frame. Noise: independent normals scaled by ``std`` (``noise=False``:
+    the means only)."""
+
+    mean: np.ndarray = field(default_factory=lambda: _MEAN.copy())
+    std: np.ndarray = field(default_factory=lambda: _STD.copy())
+    noise: bool = True
+
+    def __post_init__(self):
+        for name in ("mean", "std"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (len(Macro), len(Macro), 3) or not np.isfinite(value).all():
+                raise ValueError(f"fast body motion {name} must be finite with shape (4, 4, 3), got {value.shape}")
+        if (np.asarray(self.std) < 0).any():
+            raise ValueError("fast body motion std must be >= 0")
+
+    def displacement(self, previous: np.ndarray, actions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """(N, 3) forward, lateral, yaw of this macro for each robot; ``normals`` (N, 3) standard normal draws."""
+        out = np.asarray(self.mean)[previous, actions]
+        if self.noise:
+            out = out + np.asarray(self.std)[previous, actions] * normals
+        return out
+
+
+class FastBody(composer.Entity):
+    """A footprint-sized box on planar joints (slide x, slide y, hinge z) with velocity actuators, and the
+    quadruped's sensors under the same names (IMU site "torso", accelerometer, gyro, velocimeter, framequat,
+    four touch sensors). Attach it with ``arena.attach`` (no free joint): its joints place it in the world."""
+
+    def _build(self, name: str = "dog", timestep: float = 0.1):
+        self._mjcf_root = root = mjcf.RootElement(model=name)
+        root.default.geom.group = ROBOT_GEOM_GROUP
+        self._torso = torso = root.worldbody.add("body", name="torso", pos=(0, 0, TORSO_HEIGHT))
+        self._joints = [
+            torso.add("joint", name="root_x", type="slide", axis=(1, 0, 0)),
+            torso.add("joint", name="root_y", type="slide", axis=(0, 1, 0)),
+            torso.add("joint", name="root_yaw", type="hinge", axis=(0, 0, 1)),
+        ]
+        bottom = 0.02 - TORSO_HEIGHT
+        half_height = (TOP - TORSO_HEIGHT - bottom) / 2
+        self._geom = torso.add(
+            "geom", name="body", type="box", size=(HALF_EXTENT, HALF_EXTENT, half_height),
+            pos=(0, 0, bottom + half_height), mass=MASS, rgba=(0.7, 0.5, 0.3, 1), friction=(1.0, 0.005, 0.0001),
+            priority=1, solmix=1000.0,
+        )
+        torso.add("geom", name="nose", type="sphere", size=(0.03,), pos=(HALF_EXTENT, 0, 0.02), mass=0,
+                  rgba=(0.2, 0.2, 0.2, 1), contype=0, conaffinity=0)
+        torso.add("site", name="torso", size=(0.01,), group=5)
+        self._camera = torso.add("camera", name="egocentric", pos=(HALF_EXTENT, 0, 0.03), xyaxes=(0, -1, 0, 0, 0, 1),
+                                 fovy=90)
+        inertia_xy, inertia_yaw = MASS, MASS * (2 * (2 * HALF_EXTENT) ** 2) / 12
+        self._actuators = [
+            root.actuator.add("velocity", name=f"v_{j.name[5:]}", joint=j, kv=RESPONSE * inertia, ctrlrange=(-5, 5),
+                              ctrllimited=True, forcelimited=True, forcerange=(-limit, limit))
+            for j, inertia, limit in zip(self._joints, (inertia_xy, inertia_xy, inertia_yaw),
+                                         (PUSH, PUSH, PUSH * HALF_EXTENT))
+        ]
+        self._toe_sites = [torso.add("site", name=f"toe_{leg}", pos=(sx * 0.129, sy * 0.129, 0.02 - TORSO_HEIGHT),
+                                     size=(0.02,), group=5)
+                           for leg, (sx, sy) in zip(LEGS, ((1, 1), (1, -1), (-1, -1), (-1, 1)))]
+        s = root.sensor
+        s.add("accelerometer", name="accelerometer", site="torso")
+        s.add("gyro", name="gyro", site="torso")
+        s.add("velocimeter", name="velocimeter", site="torso")
+        s.add("framequat", name="orientation", objtype="site", objname="torso")
+        self._touch = [s.add("touch", name=f"touch_{leg}", site=site) for leg, site in zip(LEGS, self._toe_sites)]
+
+    @property
+    def mjcf_model(self) -> mjcf.RootElement:
+        return self._mjcf_root
+
+    @property
+    def root_body(self):
+        return self._torso
+
+    @property
+    def joints(self) -> list:
+        """slide x, slide y, hinge z: qpos is the world pose (x, y, yaw) as the body sits at the origin."""
+        return list(self._joints)
+
+    @property
+    def actuators(self) -> list:
+        """Velocity actuators of x, y (m/s, world frame) and yaw (rad/s)."""
+        return list(self._actuators)
+
+    @property
+    def body_geoms(self) -> list:
+        return [self._geom]
+
+    @property
+    def foot_geoms(self) -> list:
+        return []
+
+    @property
+    def imu_site(self):
+        return self._mjcf_root.find("site", "torso")
+
+    @property
+    def egocentric_camera(self):
+        return self._camera
+
+    @property
+    def accelerometer(self):
+        return self._mjcf_root.find("sensor", "accelerometer")
+
+    @property
+    def gyro(self):
+        return self._mjcf_root.find("sensor", "gyro")
+
+    @property
+    def velocimeter(self):
+        return self._mjcf_root.find("sensor", "velocimeter")
+
+    @property
+    def orientation_sensor(self):
+        return self._mjcf_root.find("sensor", "orientation")
+
+    @property
+    def touch_sensors(self) -> list:
+        return list(self._touch)
+
+    @property
+    def standing_height(self) -> float:
+        return TORSO_HEIGHT
