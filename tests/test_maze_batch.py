@@ -41,16 +41,19 @@ def test_collisions_follow_each_sub_env_s_walls(three):
              if not a.walls[r, c] and not b.walls[r, c] and a.walls[r, c + 1] and not b.walls[r, c + 1]
              and not b.walls[r, c + 2]]
     r, c = cells[0]  # free in both; its east neighbour a wall in maze a only
-    sim = BatchedSimulator(layouts=[a], num_envs=2, seed=0)
-    sim.reset()
-    sim.set_maze(1, b)
     xy = a.cell_to_world((r, c))
-    collided = np.zeros(2, dtype=bool)
-    for i in range(2):
-        sim.place_robot([i], xy, 0.0)  # facing east (+x)
-    for _ in range(6):
-        collided |= sim.step(np.full(2, int(Macro.FORWARD)))["collision"][:, 0]
-    assert collided.tolist() == [True, False]
+    # compiled with maze a and sub-env 1 switched to b (a wall switched off), or compiled with b and sub-env 0
+    # switched to a (a wall switched on: every cell is in the walls' bounding-volume hierarchy, so it collides)
+    for compiled, switched in ((a, (1, b)), (b, (0, a))):
+        sim = BatchedSimulator(layouts=[compiled], num_envs=2, seed=0)
+        sim.reset()
+        sim.set_maze(*switched)
+        collided = np.zeros(2, dtype=bool)
+        for i in range(2):
+            sim.place_robot([i], xy, 0.0)  # facing east (+x)
+        for _ in range(6):
+            collided |= sim.step(np.full(2, int(Macro.FORWARD)))["collision"][:, 0]
+        assert collided.tolist() == [True, False], compiled.name
 
 
 def test_switching_one_sub_env_leaves_the_others_untouched(three):
@@ -74,8 +77,12 @@ def test_a_new_maze_every_k_episodes_from_a_stream_and_clear_errors(three):
         sim.reset()
         names.append(sim.episode_layouts[0].maze.name)
     assert names[0::2] == names[1::2] and len(set(names)) == 3
-    with pytest.raises(ValueError, match="has pedestrians: per-sub-env mazes"):
-        BatchedSimulator(layouts=["dynamic"], num_envs=2)
+    with pytest.raises(ValueError, match="'dynamic' has 5 pedestrians, more than the pool of 2 pedestrian bodies"):
+        BatchedSimulator(layouts=["dynamic"], num_envs=2, max_pedestrians=2)
+    with pytest.raises(ValueError, match="max_pedestrians sizes the pedestrian pool"):
+        BatchedSimulator("simple", max_pedestrians=2)
+    with pytest.raises(ValueError, match="layouts must be a list of layouts or an iterator"):
+        BatchedSimulator(layouts="simple")
     with pytest.raises(ValueError, match="compiled one maze"):
         BatchedSimulator("simple").set_maze(0, three[0])
 

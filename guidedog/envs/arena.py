@@ -47,10 +47,13 @@ class MazeArena(composer.Arena):
     """A composer arena whose walls are the layout's wall cells, all inside one body named ``walls``."""
 
     def _build(self, layout: Layout, timestep: float = 0.005, name: str = "maze", wall_pool: bool = False):
-        """``wall_pool``: one box per grid cell (``wall_r_c``) instead of merged boxes, those of free cells off
-        (no contacts, a group the LiDAR does not see, transparent), so a batch can give every simulation its own
-        maze by switching cells per simulation (``Batch.expand``), with no recompilation. Boxes never move or
-        resize, so MuJoCo's bounding volumes stay valid."""
+        """``wall_pool``: one box per grid cell (``wall_r_c``) instead of merged boxes, those of free cells hidden
+        (a group the LiDAR does not see, transparent), so a batch can give every simulation its own maze by
+        switching cells per simulation (``Batch.expand``; :func:`guidedog.envs.world.switch_pool`), with no
+        recompilation. Every cell compiles with contacts on: MuJoCo builds a body's bounding-volume hierarchy
+        from the geoms that collide at compile time only, so a cell compiled off would never collide once
+        switched on; whoever compiles the pool switches the free cells' contacts off (``World.compile`` does).
+        Boxes never move or resize, so the bounding volumes stay valid."""
         super()._build(name=name)
         self._layout = layout
         model = self.mjcf_model
@@ -77,7 +80,7 @@ class MazeArena(composer.Arena):
                     self._walls_body.add(
                         "geom", name=f"wall_{r}_{c}", type="box", size=(cs / 2, cs / 2, WALL_HEIGHT / 2),
                         pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA if on else (*WALL_RGBA[:3], 0),
-                        group=OBSTACLE_GROUP if on else HIDDEN_GROUP, contype=int(on), conaffinity=int(on),
+                        group=OBSTACLE_GROUP if on else HIDDEN_GROUP, contype=1, conaffinity=1,
                     )
         for i, (r, c, nr, nc) in enumerate(() if wall_pool else wall_boxes(layout.walls)):
             centre = layout.cell_to_world((r + (nr - 1) / 2, c + (nc - 1) / 2))

@@ -163,6 +163,14 @@ class PedestrianRoutes:
             targets[:, p] = (k + 1) % n
         return positions, targets, speeds
 
+    def _waypoint(self, targets: np.ndarray) -> np.ndarray:
+        """The waypoints (B, P, 2) that ``targets`` (B, P) index, in each pedestrian's loop."""
+        return self.waypoints[np.arange(self.count)[None, :], targets]
+
+    def _loop_lengths(self) -> np.ndarray:
+        """Waypoints per loop, broadcastable against (B, P)."""
+        return self.num_waypoints[None, :]
+
     def commands(self, positions: np.ndarray, targets: np.ndarray, speeds: np.ndarray, horizon: float,
                  robot_xy: np.ndarray | None = None, yield_distance: float | None = None, *,
                  crowd: CrowdConfig | None = None, agents: np.ndarray | None = None,
@@ -183,13 +191,12 @@ class PedestrianRoutes:
             crowd = CrowdConfig(yield_distance=0.0 if yield_distance is None else yield_distance)
         if self.count == 0:
             return np.zeros(positions.shape), targets
-        p_idx = np.arange(self.count)[None, :]
-        goal = self.waypoints[p_idx, targets]
+        goal = self._waypoint(targets)
         reach = speeds * horizon
         # switch to the next waypoint once within half a macro's reach (actuator lag makes exact arrival slow)
         arrived = np.linalg.norm(goal - positions, axis=-1) < 0.5 * reach + 0.05
-        targets = np.where(arrived, (targets + 1) % self.num_waypoints[None, :], targets)
-        goal = self.waypoints[p_idx, targets]
+        targets = np.where(arrived, (targets + 1) % self._loop_lengths(), targets)
+        goal = self._waypoint(targets)
         delta = goal - positions
         dist = np.linalg.norm(delta, axis=-1, keepdims=True)
         step_speed = np.minimum(speeds[..., None], dist / horizon)
@@ -228,9 +235,8 @@ class PedestrianRoutes:
         n_batch, n_agents = agents.shape[0], agents.shape[1]
         radius = np.broadcast_to(np.asarray(agent_radius, dtype=float), (n_batch, n_agents))
         walls = self.walls if walls is None else np.asarray(walls, dtype=bool)
-        p_idx = np.arange(self.count)[None, :]
-        end = self.waypoints[p_idx, targets]
-        seg = end - self.waypoints[p_idx, (targets - 1) % self.num_waypoints[None, :]]
+        end = self._waypoint(targets)
+        seg = end - self._waypoint((targets - 1) % self._loop_lengths())
         length = np.linalg.norm(seg, axis=-1)
         along = seg / np.maximum(length, 1e-9)[..., None]
         left = np.stack([-along[..., 1], along[..., 0]], axis=-1)
@@ -367,3 +373,100 @@ class PedestrianRoutes:
         rc = np.floor(self._cells(a[:, None, :] + t[None, :, None] * (b - a)[:, None, :])).astype(np.int64)
         hit = self._is_wall(walls, np.broadcast_to(world[:, None], rc.shape[:-1]), rc[..., 0], rc[..., 1])
         return ~hit.any(axis=-1)
+
+
+def parking_spots(layout: Layout, slots: int) -> np.ndarray:
+    """Where a pedestrian pool's unused bodies wait (``slots``, 2): in a row 1 m outside the grid's top-right
+    corner, 1 m apart, out of every ray's and body's way."""
+    width, height = layout.size
+    return np.stack([width / 2 + 1.0 + np.arange(slots, dtype=float), np.full(slots, height / 2 + 1.0)], axis=-1)
+
+
+class BatchedRoutes(PedestrianRoutes):
+    """Per-world routes for worlds that run different layouts (one wall grid each) with a pool of ``slots``
+    pedestrian bodies: world b's first ``counts[b]`` slots walk its own layout's loops, the others are parked
+    (at :func:`parking_spots`, one waypoint, no speed, commanded still).
+
+    The same controller as :class:`PedestrianRoutes` on padded per-world arrays, vectorised over worlds and
+    slots: ``waypoints`` (B, K, W, 2), ``num_waypoints`` (B, K), ``speed_range`` (B, K, 2), ``active`` (B, K)
+    and ``walls`` (B, R, C). :meth:`set_world` switches one world's layout; :meth:`sample_world` draws its
+    speeds and phases exactly as its layout's own :class:`PedestrianRoutes` would (the same random draws).
+    """
+
+    def __init__(self, layout: Layout, num_worlds: int, slots: int):
+        n, k = int(num_worlds), int(slots)
+        self.count, self.num_worlds, self.shape = k, n, tuple(layout.shape)
+        self.cell_size = layout.cell_size
+        self.extent = np.array(layout.size)
+        self.parking = parking_spots(layout, k)
+        self.waypoints = np.zeros((n, k, 1, 2))
+        self.num_waypoints = np.ones((n, k), dtype=np.int64)
+        self.speed_range = np.zeros((n, k, 2))
+        self.active = np.zeros((n, k), dtype=bool)
+        self.counts = np.zeros(n, dtype=np.int64)
+        self.walls = np.zeros((n, *self.shape), dtype=bool)
+        self.routes: list[PedestrianRoutes | None] = [None] * n
+        for b in range(n):
+            self.set_world(b, layout)
+
+    def set_world(self, b: int, layout: Layout, routes: PedestrianRoutes | None = None) -> None:
+        """World ``b`` runs ``layout`` (``routes``: its :class:`PedestrianRoutes`, if already built)."""
+        if tuple(layout.shape) != self.shape or layout.cell_size != self.cell_size:
+            raise ValueError(f"layout {layout.name!r} is {layout.shape} of {layout.cell_size} m cells, these "
+                             f"routes' grid {self.shape} of {self.cell_size} m")
+        routes = routes or PedestrianRoutes(layout)
+        p = routes.count
+        if p > self.count:
+            raise ValueError(f"layout {layout.name!r} has {p} pedestrians, more than the {self.count} pedestrian "
+                             "bodies of this world (max_pedestrians)")
+        width = routes.waypoints.shape[1]
+        if width > self.waypoints.shape[2]:  # a longer loop than any so far: widen the padding
+            self.waypoints = np.pad(self.waypoints, [(0, 0), (0, 0), (0, width - self.waypoints.shape[2]), (0, 0)],
+                                    mode="edge")
+        self.waypoints[b] = self.parking[:, None, :]
+        self.waypoints[b, :p, :width] = routes.waypoints
+        self.num_waypoints[b] = 1
+        self.num_waypoints[b, :p] = routes.num_waypoints
+        self.speed_range[b] = 0.0
+        self.speed_range[b, :p] = routes.speed_range
+        self.active[b] = np.arange(self.count) < p
+        self.counts[b] = p
+        self.walls[b] = layout.walls
+        self.routes[b] = routes
+
+    def sample(self, rng, batch: int = 1):
+        raise TypeError("per-world routes draw one world at a time: use sample_world(b, rng)")
+
+    def sample_world(self, b: int, rng: np.random.Generator | np.random.RandomState):
+        """World ``b``'s seeded speeds and phases (the draws of its layout's own routes): positions (K, 2), the
+        parked ones at their spots, next waypoints (K,) and speeds (K,) (0 for the parked)."""
+        positions, targets, speeds = self.routes[b].sample(rng)
+        return self._padded(b, positions[0], targets[0], speeds[0])
+
+    def placed(self, b: int):
+        """World ``b``'s pedestrians at the first waypoint of their loops at their slowest speed, without a random
+        draw (where :meth:`set_world` leaves them until a reset draws their phases): as :meth:`sample_world`."""
+        r = self.routes[b]
+        return self._padded(b, r.waypoints[:, 0], 1 % r.num_waypoints, r.speed_range[:, 0].copy())
+
+    def _padded(self, b, positions, targets, speeds):
+        p = self.counts[b]
+        out = self.parking.copy(), np.zeros(self.count, dtype=np.int64), np.zeros(self.count)
+        out[0][:p], out[1][:p], out[2][:p] = positions, targets, speeds
+        return out
+
+    def _waypoint(self, targets: np.ndarray) -> np.ndarray:
+        return self.waypoints[np.arange(self.num_worlds)[:, None], np.arange(self.count)[None, :], targets]
+
+    def _loop_lengths(self) -> np.ndarray:
+        return self.num_waypoints
+
+    def commands(self, positions: np.ndarray, targets: np.ndarray, speeds: np.ndarray, horizon: float,
+                 *args, **kwargs):
+        """As :meth:`PedestrianRoutes.commands` for all ``num_worlds`` worlds at once (``walls`` defaults to
+        each world's own grid); parked slots are commanded still."""
+        if np.shape(positions)[:2] != (self.num_worlds, self.count):
+            raise ValueError(f"expected positions of shape ({self.num_worlds}, {self.count}, 2), got "
+                             f"{np.shape(positions)}")
+        velocity, targets = super().commands(positions, targets, speeds, horizon, *args, **kwargs)
+        return np.where(self.active[..., None], velocity, 0.0), targets

@@ -21,7 +21,6 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP
 from guidedog.envs.bodies import make_body
 from guidedog.envs.events import (
     EVENT_KEYS,
@@ -36,8 +35,9 @@ from guidedog.envs.events import (
 from guidedog.envs.gait import Macro
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig
+from guidedog.envs.pedestrians import BatchedRoutes
 from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading
-from guidedog.envs.world import LIDAR_GEOMGROUP, World, WorldIndex
+from guidedog.envs.world import LIDAR_GEOMGROUP, POOL_GEOM_FIELDS, MazeSource, World, WorldIndex, switch_pool
 
 # MjData's integration state (mjSTATE_INTEGRATION): mujoco.batch binds these as views of each simulation's state
 MJ_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl", "qfrc_applied",
@@ -118,13 +118,17 @@ class BatchedSimulator:
         layouts: Sequence[str | Layout] | Iterator[Layout] | None = None,
         layout_every: int = 1,
         body: str = "quadruped",
+        max_pedestrians: int | None = None,
         **options,
     ):
         """``layouts``: a different maze in every sub-env, all in this one batch: a list (each reset draws one
         from the sub-env's stream) or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the
         next), a new one every ``layout_every`` episodes. The world then holds one wall box per grid cell, switched
-        on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. Static mazes only:
-        layouts with pedestrians need per-sub-env routes (not yet).
+        on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. It also holds a pool
+        of ``max_pedestrians`` pedestrian bodies (default: the most any layout of a list has; for an iterator, as
+        many as its first maze has): sub-env i's first ones walk its own maze's loops (per-world routes,
+        :class:`~guidedog.envs.pedestrians.BatchedRoutes`), the others are parked outside the grid, with no
+        contacts, hidden from the LiDAR and transparent. A maze with more pedestrians than the pool is an error.
 
         ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`): the same world with the walker
         swapped."""
@@ -136,20 +140,11 @@ class BatchedSimulator:
         if configs.pop("camera", False):
             raise ValueError("the batched simulator has no camera observation; use guidedog.envs.load(camera=True)")
         configs.pop("camera_size", None)
-        self._layout_list, self._layout_stream = None, None
-        if layouts is not None:
-            if isinstance(layouts, Iterator):
-                self._layout_stream = layouts
-                layout = self._checked(next(layouts))
-            else:
-                self._layout_list = [self._checked(resolve_layout(x)) for x in layouts]
-                if not self._layout_list:
-                    raise ValueError("layouts is empty: give at least one layout")
-                layout = self._layout_list[0]
-            for other in self._layout_list or ():
-                if other.shape != layout.shape or other.cell_size != layout.cell_size:
-                    raise ValueError(f"layouts must share one grid: {other.name!r} is {other.shape} of "
-                                     f"{other.cell_size} m cells, {layout.name!r} {layout.shape} of {layout.cell_size}")
+        if layouts is None and max_pedestrians is not None:
+            raise ValueError("max_pedestrians sizes the pedestrian pool of per-sub-env mazes: give layouts= too")
+        self.mazes = None if layouts is None else MazeSource(layouts, max_pedestrians)
+        if self.mazes is not None:
+            layout = self.mazes.first
         self.layout = resolve_layout(layout)
         self.layout_every = int(layout_every)
         self.gait, self.events_cfg = configs["gait"], configs["events"]
@@ -160,9 +155,15 @@ class BatchedSimulator:
         self.reset_distribution = reset or ResetDistribution()
         self.randomisation = randomisation or Randomisation()
         self.body = make_body(body, self.gait)
-        self.world = World(self.layout, self.gait, wall_pool=layouts is not None, body=self.body)
+        pool = self.mazes is not None
+        self.world = World(self.layout, self.gait, wall_pool=pool, body=self.body,
+                           pedestrians=self.mazes.max_pedestrians if pool else None)
         self.model = self.world.compile()
         self.index = WorldIndex.from_world(self.world, self.model)
+        # the controller's routes: the one layout's, or per sub-env over the pool of bodies
+        self.routes = BatchedRoutes(self.layout, self.num_envs, len(self.world.pedestrians)) if pool else \
+            self.world.routes
+        self.max_pedestrians = self.routes.count  # pedestrian bodies in the world
         threads = num_threads if num_threads is not None else min(self.num_envs, os.cpu_count() or 1)
         self.batch = mujoco.batch.Batch(self.model, self.num_envs, nthread=threads)
         self.steps_per_macro = self.body.steps_per_macro
@@ -176,12 +177,11 @@ class BatchedSimulator:
         self._time = self.batch.bind("time")
         self._ctrl = self.batch.bind("ctrl")
         self._xpos, self._sensordata = self.batch.bind("xpos"), self.batch.bind("sensordata")
-        n, p = self.num_envs, self.world.routes.count
+        n, p = self.num_envs, self.routes.count
         self.steps = np.zeros(n, dtype=np.int64)
         self.episodes_on_layout = np.full(n, -1, dtype=np.int64)  # -1: no maze drawn yet (a wall pool only)
         if self.world.wall_pool:
-            self._cell_fields = {f: self.batch.expand(f) for f in ("geom_contype", "geom_conaffinity", "geom_group",
-                                                                   "geom_rgba")}
+            self._cell_fields = {f: self.batch.expand(f) for f in POOL_GEOM_FIELDS}
         self.start_probability = np.zeros(n)  # the curriculum probability each sub-env's episode started with
         self.ped_targets = np.zeros((n, p), dtype=np.int64)
         self.ped_speeds = np.zeros((n, p))
@@ -196,6 +196,9 @@ class BatchedSimulator:
         self.seed(seed)
         # allocate the observation buffers from the default state, without drawing from the seeded streams
         self.batch.reset()
+        if self.world.wall_pool:  # every sub-env starts on the first maze, its unused pedestrians parked
+            for i in range(n):
+                self._switch(i, self.layout)
         self._observe(np.arange(n), collided=np.zeros(n, dtype=bool))
 
     @contextmanager
@@ -239,8 +242,13 @@ class BatchedSimulator:
         idx = self.index
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         for i in ids:
-            positions, targets, speeds = self.world.routes.sample(self.rngs[i])
-            maze = self._draw_maze(i)
+            maze = self._draw_maze(i)  # first: a maze's own routes make the draws below
+            if self.world.wall_pool:
+                positions, targets, speeds = self.routes.sample_world(i, self.rngs[i])
+                walking = int(self.routes.counts[i])
+            else:
+                positions, targets, speeds = (v[0] for v in self.routes.sample(self.rngs[i]))
+                walking = self.routes.count
             if dist.goal == "random":
                 goals = self._goal_cells(maze)
                 self.episode_layouts[i] = self._episode_layout(maze, goals[self.rngs[i].randint(len(goals))])
@@ -248,16 +256,16 @@ class BatchedSimulator:
                 self.episode_layouts[i] = self._episode_layout(maze, maze.goal)
             self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
             self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
-            xy, yaw = self._sample_start(self.rngs[i], positions[0], self.start_probability[i],
+            xy, yaw = self._sample_start(self.rngs[i], positions[:walking], self.start_probability[i],
                                          self.episode_layouts[i])
             self._qpos[i, idx.robot_qpos] = self.body.standing_qpos(xy, yaw, self.world.robot.standing_height)
             self._qvel[i, idx.robot_qvel] = 0.0
-            if self.world.routes.count:
-                if self.randomisation.pedestrian_speed is not None:
+            if self.routes.count:
+                if self.randomisation.pedestrian_speed is not None and walking:
                     speeds = speeds * self.rngs[i].uniform(*self.randomisation.pedestrian_speed)
-                self._qpos[i, idx.ped_qpos] = positions[0]
+                self._qpos[i, idx.ped_qpos] = positions
                 self._qvel[i, idx.ped_qvel] = 0.0
-                self.ped_targets[i], self.ped_speeds[i] = targets[0], speeds[0]
+                self.ped_targets[i], self.ped_speeds[i] = targets, speeds
             if self.randomisation.friction is not None:
                 friction = self.batch.expand("geom_friction")
                 friction[i] = self._base_friction * [self.rngs[i].uniform(*self.randomisation.friction), 1, 1]
@@ -305,42 +313,35 @@ class BatchedSimulator:
             self._goal_candidates[id(maze)] = np.array(cells, dtype=np.int64)
         return self._goal_candidates[id(maze)]
 
-    @staticmethod
-    def _checked(maze) -> Layout:
-        maze = resolve_layout(maze)
-        if maze.pedestrians:
-            raise ValueError(f"layout {maze.name!r} has pedestrians: per-sub-env mazes (layouts=...) are static "
-                             "only for now")
-        return maze
-
     def _draw_maze(self, i: int) -> Layout:
         """The maze sub-env ``i`` runs next: the same one until ``layout_every`` episodes ran on it."""
         current = self.episode_layouts[i].maze
-        if self._layout_list is None and self._layout_stream is None:
+        if self.mazes is None:
             return current
         if 0 <= self.episodes_on_layout[i] < self.layout_every:
             self.episodes_on_layout[i] += 1
             return current
-        if self._layout_stream is not None:
-            maze = self._checked(next(self._layout_stream))
-        else:
-            maze = self._layout_list[self.rngs[i].randint(len(self._layout_list))]
-        self.set_maze(i, maze)
+        maze = self.mazes.draw(self.rngs[i])
+        self._switch(i, maze)
         self.episodes_on_layout[i] = 1
         return maze
 
-    def set_maze(self, i: int, maze: Layout) -> None:
-        """Switch sub-env ``i``'s walls to ``maze``'s (its next reset places the robot in it)."""
+    def set_maze(self, i: int, maze: str | Layout) -> None:
+        """Switch sub-env ``i`` to ``maze`` now: its walls, its pedestrians' routes (they stand at the start of
+        their loops until a reset draws their phases and speeds; the unused bodies are parked) and its goal. Its
+        next reset places the robot in it and counts as its first episode there (``layout_every``)."""
         if not self.world.wall_pool:
             raise ValueError("this simulator compiled one maze; build it with layouts=[...] to switch mazes")
-        if maze.shape != self.layout.shape:
-            raise ValueError(f"maze {maze.name!r} is {maze.shape}, the batch's grid is {self.layout.shape}")
-        cells, on = self.index.wall_cells, maze.walls
-        f = self._cell_fields
-        f["geom_contype"][i, cells] = on
-        f["geom_conaffinity"][i, cells] = on
-        f["geom_group"][i, cells] = np.where(on, OBSTACLE_GROUP, HIDDEN_GROUP)
-        f["geom_rgba"][i, cells, 3] = on
+        self._switch(i, self.mazes.checked(maze))
+        self.episodes_on_layout[i] = 0
+
+    def _switch(self, i: int, maze: Layout) -> None:
+        self.routes.set_world(i, maze)
+        switch_pool({f: v[i] for f, v in self._cell_fields.items()}, self.index, maze.walls, self.routes.active[i])
+        if self.routes.count:
+            idx = self.index
+            self._qpos[i, idx.ped_qpos], self.ped_targets[i], self.ped_speeds[i] = self.routes.placed(i)
+            self._qvel[i, idx.ped_qvel] = 0.0
         self.episode_layouts[i] = self._episode_layout(maze, maze.goal)
 
     def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray, probability: float,
@@ -394,12 +395,11 @@ class BatchedSimulator:
         if velocity is not None:
             self._qvel[:, idx.robot_qvel] = velocity
         self.previous_action[:] = actions
-        if self.world.routes.count:
+        if self.routes.count:
             positions = self._qpos[:, idx.ped_qpos]
-            vel, self.ped_targets = self.world.routes.commands(positions, self.ped_targets, self.ped_speeds,
-                                                               self.gait.macro_duration,
-                                                               self._qpos[:, idx.robot_qpos][:, :2],
-                                                               crowd=self.crowd)
+            vel, self.ped_targets = self.routes.commands(positions, self.ped_targets, self.ped_speeds,
+                                                         self.gait.macro_duration,
+                                                         self._qpos[:, idx.robot_qpos][:, :2], crowd=self.crowd)
             control[:, :, idx.ped_ctrl.reshape(-1)] = vel.reshape(self.num_envs, 1, -1)
         time_before = self._time.copy()
         with self._timed("physics rollout"):
@@ -516,6 +516,7 @@ class BatchedSimulator:
             "observation": self.observation(),
             "goals": [tuple(int(v) for v in e.layout.goal) for e in self.episode_layouts],
             "mazes": [e.maze.to_text() for e in self.episode_layouts] if self.world.wall_pool else None,
+            "maze_names": [e.maze.name for e in self.episode_layouts],
             "episodes_on_layout": self.episodes_on_layout.copy(),
             "previous_action": self.previous_action.copy(), "body_noise": self._body_noise.copy(),
         }
@@ -526,6 +527,13 @@ class BatchedSimulator:
     def set_state(self, state: dict) -> None:
         if len(state["rngs"]) != self.num_envs:
             raise ValueError(f"a state of {len(state['rngs'])} sub-envs does not fit {self.num_envs}")
+        mazes = state.get("mazes")  # first: switching a maze places its pedestrians, which the physics then restores
+        if mazes is not None:
+            names = state.get("maze_names") or ["custom"] * len(mazes)
+            for i, (text, name) in enumerate(zip(mazes, names)):
+                if text != self.episode_layouts[i].maze.to_text():
+                    self._switch(i, self.mazes.checked(Layout.from_text(text, name=name, shape=self.layout.shape,
+                                                                   cell_size=self.layout.cell_size)))
         for f, value in state["physics"].items():
             self.batch.bind(f)[...] = value
         self.steps[:], self.start_probability[:] = state["steps"], state["start_probability"]
@@ -537,11 +545,6 @@ class BatchedSimulator:
             self.batch.expand("geom_friction")[...] = state["friction"]
         for k, v in state["observation"].items():
             self._obs[k][...] = v
-        mazes = state.get("mazes")
-        if mazes is not None:
-            for i, text in enumerate(mazes):
-                if text != self.episode_layouts[i].maze.to_text():
-                    self.set_maze(i, Layout.from_text(text, shape=self.layout.shape, cell_size=self.layout.cell_size))
         if "previous_action" in state:
             self.previous_action[:], self._body_noise[...] = state["previous_action"], state["body_noise"]
         if "episodes_on_layout" in state:
@@ -553,4 +556,12 @@ class BatchedSimulator:
 
     @property
     def pedestrian_positions(self) -> np.ndarray:
+        """(N, P, 2) metres: every pedestrian body's position, the parked ones of a pool included."""
         return self._qpos[:, self.index.ped_qpos].copy()
+
+    @property
+    def pedestrian_active(self) -> np.ndarray:
+        """(N, P) bool: which pedestrian bodies walk their sub-env's maze (all of them without a pool)."""
+        if self.world.wall_pool:
+            return self.routes.active.copy()
+        return np.ones((self.num_envs, self.routes.count), dtype=bool)

@@ -7,16 +7,17 @@ addresses (qpos slices, sensor rows, actuator ids) both need, read from the comp
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from guidedog.envs.arena import OBSTACLE_GROUP, MazeArena
+from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP, MazeArena
 from guidedog.envs.bodies import FastBodyDriver, QuadrupedBody, make_body
 from guidedog.envs.gait import GaitConfig
-from guidedog.envs.layout import Layout
+from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.pedestrians import Pedestrian, PedestrianRoutes
 
 
@@ -29,8 +30,10 @@ class World:
     """
 
     def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: bool = False,
-                 body: str | QuadrupedBody | FastBodyDriver = "quadruped"):
-        """``body``: "quadruped" (default), "fast", or a body object of :mod:`guidedog.envs.bodies`."""
+                 body: str | QuadrupedBody | FastBodyDriver = "quadruped", pedestrians: int | None = None):
+        """``body``: "quadruped" (default), "fast", or a body object of :mod:`guidedog.envs.bodies`.
+        ``pedestrians``: how many pedestrian bodies the world holds (default: the layout's pedestrians), a pool
+        for worlds that switch layouts; those beyond a layout's own are parked by whoever switches them."""
         self.layout = layout
         self.gait = gait or GaitConfig()
         self.wall_pool = wall_pool
@@ -46,7 +49,11 @@ class World:
             option.noslip_iterations = 0  # noslip serves the quadruped's feet; nothing here touches the floor
             self.arena.floor.contype = self.arena.floor.conaffinity = 0  # so the floor needs no collision tests
         self.routes = PedestrianRoutes(layout)
-        self.pedestrians = [Pedestrian(name=f"ped{i}") for i in range(self.routes.count)]
+        slots = self.routes.count if pedestrians is None else pedestrians
+        if not (isinstance(slots, int | np.integer) and slots >= self.routes.count):
+            raise ValueError(f"pedestrians must be an int >= the {self.routes.count} pedestrians of layout "
+                             f"{layout.name!r}, got {pedestrians!r}")
+        self.pedestrians = [Pedestrian(name=f"ped{i}") for i in range(int(slots))]
         for ped in self.pedestrians:
             self.arena.attach(ped, attach_site=self.arena.crowd_site)
         sensors = self.arena.mjcf_model.sensor
@@ -61,8 +68,18 @@ class World:
         return self.arena.mjcf_model
 
     def compile(self) -> mujoco.MjModel:
-        """The world as one compiled ``MjModel`` (for ``mujoco.batch`` / ``mujoco.rollout``)."""
-        return mjcf.Physics.from_mjcf_model(self.mjcf_model).model.ptr
+        """The world as one compiled ``MjModel`` (for ``mujoco.batch`` / ``mujoco.rollout``); a pool world's is
+        switched to its layout (the free cells' contacts and the unused pedestrians off)."""
+        model = mjcf.Physics.from_mjcf_model(self.mjcf_model).model.ptr
+        if self.wall_pool:
+            self.switch(model, self.layout)
+        return model
+
+    def switch(self, model: mujoco.MjModel, layout: Layout, index: WorldIndex | None = None) -> None:
+        """Switch a compiled pool world's own model fields to ``layout`` (its walls and its pedestrians)."""
+        index = index or WorldIndex.from_world(self, model)
+        fields = {f: getattr(model, f) for f in POOL_GEOM_FIELDS}
+        switch_pool(fields, index, layout.walls, np.arange(len(self.pedestrians)) < len(layout.pedestrians))
 
 
 @dataclass
@@ -81,6 +98,8 @@ class WorldIndex:
     contact_rows: np.ndarray  # sensordata rows of the robot-vs-walls and robot-vs-crowd contact counts
     robot_bodies: np.ndarray  # body ids of the robot (excluded from its own LiDAR)
     wall_cells: np.ndarray | None = None  # (rows, cols) geom ids of a wall pool's per-cell boxes, else None
+    ped_geoms: np.ndarray | None = None  # (P,) geom ids of the pedestrians' bodies
+    marker_sites: np.ndarray | None = None  # site ids of the goal and start markers
 
     @classmethod
     def from_world(cls, world: World, model: mujoco.MjModel) -> WorldIndex:
@@ -124,6 +143,9 @@ class WorldIndex:
             contact_rows=contact_rows,
             robot_bodies=robot_bodies,
             wall_cells=wall_cells,
+            ped_geoms=np.array([_id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in physics_names.ped_geoms],
+                               dtype=np.int64),
+            marker_sites=np.array([_id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in ("goal", "start")]),
         )
 
 
@@ -142,7 +164,69 @@ class _FullNames:
         self.imu_site = robot.imu_site.full_identifier
         self.ped_joints = [[j.full_identifier for j in p.joints] for p in world.pedestrians]
         self.ped_act = [[a.full_identifier for a in p.actuators] for p in world.pedestrians]
+        self.ped_geoms = [p.geom.full_identifier for p in world.pedestrians]
         self.contact_sensors = [s.full_identifier for s in world.contact_sensors]
+
+
+class MazeSource:
+    """Where a pool world's mazes come from: a list (each draw picks one with the drawing world's random stream)
+    or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the next), and how many pedestrian
+    bodies the pool holds: ``max_pedestrians``, default the most any layout of a list has, or for an iterator
+    as many as its first maze has (a stream of mazes with k pedestrians each needs no more). A maze with more
+    pedestrians than the pool, or on another grid, is a one-line error naming it."""
+
+    def __init__(self, layouts: Sequence[str | Layout] | Iterator[Layout], max_pedestrians: int | None = None):
+        if max_pedestrians is not None and not (isinstance(max_pedestrians, int | np.integer)
+                                                and max_pedestrians >= 0):
+            raise ValueError(f"max_pedestrians must be an int >= 0, got {max_pedestrians!r}")
+        self.layouts: list[Layout] | None = None
+        self.stream: Iterator[Layout] | None = None
+        if isinstance(layouts, Iterator):
+            self.stream = layouts
+            drawn = [resolve_layout(next(layouts))]
+        elif isinstance(layouts, str | Layout) or not isinstance(layouts, Sequence):
+            raise ValueError(f"layouts must be a list of layouts or an iterator of them, got {type(layouts).__name__}")
+        else:
+            self.layouts = drawn = [resolve_layout(x) for x in layouts]
+            if not drawn:
+                raise ValueError("layouts is empty: give at least one layout")
+        self.first = drawn[0]
+        most = max(len(m.pedestrians) for m in drawn)
+        self.max_pedestrians = most if max_pedestrians is None else int(max_pedestrians)
+        for maze in drawn:
+            self.checked(maze)
+
+    def checked(self, maze: str | Layout) -> Layout:
+        maze = resolve_layout(maze)
+        first = self.first
+        if maze.shape != first.shape or maze.cell_size != first.cell_size:
+            raise ValueError(f"layouts must share one grid: {maze.name!r} is {maze.shape} of {maze.cell_size} m "
+                             f"cells, {first.name!r} {first.shape} of {first.cell_size}")
+        if len(maze.pedestrians) > self.max_pedestrians:
+            raise ValueError(f"maze {maze.name!r} has {len(maze.pedestrians)} pedestrians, more than the pool of "
+                             f"{self.max_pedestrians} pedestrian bodies: raise max_pedestrians")
+        return maze
+
+    def draw(self, rng: np.random.RandomState) -> Layout:
+        """The next maze: the iterator's next (checked), or one of the list picked with ``rng``."""
+        if self.stream is not None:
+            return self.checked(next(self.stream))
+        return self.layouts[rng.randint(len(self.layouts))]
+
+
+POOL_GEOM_FIELDS = ("geom_contype", "geom_conaffinity", "geom_group", "geom_rgba")
+
+
+def switch_pool(fields: dict[str, np.ndarray], index: WorldIndex, walls: np.ndarray, active: np.ndarray) -> None:
+    """Set one simulation of a pool world to a maze: ``fields`` are its writable ``POOL_GEOM_FIELDS`` (a row of
+    ``Batch.expand``'s, or a model's own), ``walls`` (R, C) the wall cells switched on, ``active`` (K,) the
+    pedestrian bodies in use. Off (free cells, parked pedestrians): no contacts, a group the LiDAR does not see,
+    transparent. Nothing moves or resizes, so MuJoCo's bounding volumes stay valid."""
+    for ids, on in ((index.wall_cells, np.asarray(walls, dtype=bool)), (index.ped_geoms, np.asarray(active, bool))):
+        fields["geom_contype"][ids] = on
+        fields["geom_conaffinity"][ids] = on
+        fields["geom_group"][ids] = np.where(on, OBSTACLE_GROUP, HIDDEN_GROUP)
+        fields["geom_rgba"][ids, 3] = on
 
 
 def _id(model: mujoco.MjModel, kind, name: str) -> int:
