@@ -159,7 +159,11 @@ class GuideDogEnv(EnvBase):
 
 def make_env(layout: str | Layout = "simple", num_envs: int = 1, seed: int | None = None, **options) -> GuideDogEnv:
     """The guide-dog world as a batched TorchRL env; ``options`` as :func:`guidedog.envs.load` plus ``reset``
-    (a :class:`ResetDistribution` or dict), ``randomisation``, ``num_threads`` and ``device``."""
+    (a :class:`ResetDistribution` or dict), ``randomisation``, ``num_threads`` and ``device``.
+
+    ``layouts`` (a list, or an iterator such as ``guidedog.envs.mazes.stream(pedestrians=2)``), ``layout_every``
+    and ``max_pedestrians``: a different maze in every sub-env, pedestrians included, in one batch
+    (:class:`~guidedog.envs.simulator.BatchedSimulator`)."""
     return GuideDogEnv(layout, num_envs=num_envs, seed=seed, **options)
 
 

@@ -9,7 +9,7 @@ world's own ``time_limit``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import gymnasium as gym
 import mujoco
@@ -34,10 +34,16 @@ class GuideDogGymEnv(gym.Env):
 
     def __init__(self, layout: str | Layout = "simple", render_mode: str | None = None, render_size: int = 240,
                  observation_keys: Sequence[str] = DEFAULT_OBSERVATION_KEYS,
-                 scales: Mapping[str, float] | None = None, **options):
+                 scales: Mapping[str, float] | None = None,
+                 layouts: Sequence[str | Layout] | Iterator[Layout] | None = None, layout_every: int = 1,
+                 max_pedestrians: int | None = None, **options):
+        """``layouts``, ``layout_every``, ``max_pedestrians``: a new maze every ``layout_every`` episodes, drawn
+        from a list or taken from an iterator such as ``guidedog.envs.mazes.stream()``, as for
+        :class:`~guidedog.envs.simulator.BatchedSimulator` (``layout`` is then ignored)."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.sim = BatchedSimulator(layout, num_envs=1, seed=options.pop("seed", None), **options)
+        self.sim = BatchedSimulator(layout, num_envs=1, seed=options.pop("seed", None), layouts=layouts,
+                                    layout_every=layout_every, max_pedestrians=max_pedestrians, **options)
         self.render_mode = render_mode
         self._render_size = render_size
         self._renderer = None
@@ -75,9 +81,11 @@ class GuideDogGymEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.sim.model, self._render_size, self._render_size)
+            self._scene = self.sim.scene_model(0)  # its own copy: a pool's walls and pedestrians are per simulation
+            self._renderer = mujoco.Renderer(self._scene, self._render_size, self._render_size)
+        self.sim.scene_model(0, self._scene)  # this episode's maze, pedestrians and goal
         data = self.sim.batch.get_data(0)  # the state only: compute positions and cameras before drawing
-        mujoco.mj_forward(self.sim.model, data)
+        mujoco.mj_forward(self._scene, data)
         self._renderer.update_scene(data, camera="top_down")
         return self._renderer.render()
 

@@ -9,6 +9,7 @@ It returns named keys only; the flat vector a network reads is :func:`guidedog.e
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import time
@@ -553,6 +554,18 @@ class BatchedSimulator:
             self.episode_layouts[i] = self._episode_layout(self.episode_layouts[i].maze, goal)
             self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
             self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
+
+    def scene_model(self, i: int = 0, model: mujoco.MjModel | None = None) -> mujoco.MjModel:
+        """The world model as sub-env ``i`` has it, for drawing: a copy (or ``model``, updated in place) with its
+        maze's walls and pedestrians (a pool's per-simulation fields) and its goal and start markers."""
+        model = model if model is not None else copy.deepcopy(self.model)
+        if self.world.wall_pool:
+            for f, values in self._cell_fields.items():
+                getattr(model, f)[...] = values[i]
+        episode = self.episode_layouts[i]
+        for site, xy in zip(self.index.marker_sites, (self._goal_xy[i], episode.layout.start_xy)):
+            model.site_pos[site, :2] = xy
+        return model
 
     @property
     def pedestrian_positions(self) -> np.ndarray:

@@ -8,7 +8,7 @@ casts the LiDAR and computes the events with the shared vectorised functions in 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -31,8 +31,8 @@ from guidedog.envs.events import (
 from guidedog.envs.gait import GaitConfig, Macro
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig, cast_lidar
-from guidedog.envs.pedestrians import CrowdConfig
-from guidedog.envs.world import World, WorldIndex
+from guidedog.envs.pedestrians import BatchedRoutes, CrowdConfig
+from guidedog.envs.world import MazeSource, World, WorldIndex
 
 SETTLE_MACROS = 1  # wait macros played at reset so the first decision starts from a settled stance
 
@@ -46,7 +46,14 @@ def start_heading(layout: Layout) -> float:
 
 class Navigate(composer.Task):
     """Walk the robot (the quadruped, or ``body="fast"``) from the layout's start to its goal past walls and
-    pedestrians."""
+    pedestrians.
+
+    ``layouts``: a new maze every ``layout_every`` episodes, drawn from a list with the episode's random state
+    or taken from an iterator, in this one model: a wall pool and a pool of ``max_pedestrians`` pedestrian
+    bodies (:class:`~guidedog.envs.world.MazeSource`), switched at each episode's start (the model fields of
+    :func:`~guidedog.envs.world.switch_pool`), as the batched simulator does per simulation; ``layout`` is
+    then ignored.
+    """
 
     def __init__(
         self,
@@ -59,8 +66,22 @@ class Navigate(composer.Task):
         camera: bool = False,
         camera_size: tuple[int, int] = (64, 64),
         body: str = "quadruped",
+        layouts: Sequence[str | Layout] | Iterator[Layout] | None = None,
+        layout_every: int = 1,
+        max_pedestrians: int | None = None,
     ):
-        self._world = World(layout, gait, body=body)
+        if layouts is None and max_pedestrians is not None:
+            raise ValueError("max_pedestrians sizes the pedestrian pool of per-episode mazes: give layouts= too")
+        if not (isinstance(layout_every, int | np.integer) and layout_every >= 1):
+            raise ValueError(f"layout_every must be a positive int of episodes, got {layout_every!r}")
+        self._mazes = None if layouts is None else MazeSource(layouts, max_pedestrians)
+        if self._mazes is not None:
+            layout = self._mazes.first
+        self._layout_every, self._episodes_on_layout = int(layout_every), -1
+        self._world = World(layout, gait, body=body, wall_pool=self._mazes is not None,
+                            pedestrians=None if self._mazes is None else self._mazes.max_pedestrians)
+        self._routes = self._world.routes if self._mazes is None else \
+            BatchedRoutes(layout, 1, len(self._world.pedestrians))
         self._body = self._world.body
         self._layout = layout
         self._gait = self._world.gait
@@ -74,8 +95,8 @@ class Navigate(composer.Task):
         self._start_yaw = start_heading(layout)
         self._start_geodesic = float(layout.geodesic_distance(layout.start_xy))
         self._contacts = np.zeros((self._steps_per_macro, 0))
-        self._ped_targets = np.zeros((1, self._world.routes.count), dtype=np.int64)
-        self._ped_speeds = np.zeros((1, self._world.routes.count))
+        self._ped_targets = np.zeros((1, self._routes.count), dtype=np.int64)
+        self._ped_speeds = np.zeros((1, self._routes.count))
         self._previous = np.array([int(Macro.WAIT)])
         self._noise = np.zeros((self._events_cfg.time_limit if self._body.noisy else 1, 3))
         self._controls = np.zeros((self._steps_per_macro, 0))
@@ -92,6 +113,7 @@ class Navigate(composer.Task):
 
     @property
     def layout(self) -> Layout:
+        """This episode's layout (with ``layouts``, the maze drawn for it)."""
         return self._layout
 
     @property
@@ -137,9 +159,14 @@ class Navigate(composer.Task):
         idx = self._ensure_index(physics)
         data = physics.data.ptr
         self._steps = 0
+        if self._mazes is not None:  # first: the maze's own routes make the draws below
+            self._switch_maze(physics, random_state)
+            positions, targets, speeds = (v[None] for v in self._routes.sample_world(0, random_state))
+            positions, self._ped_targets, self._ped_speeds = positions, targets, speeds
+        else:
+            positions, self._ped_targets, self._ped_speeds = self._routes.sample(random_state)
         self._set_robot_pose(physics, self._layout.start_xy, yaw_quat(self._start_yaw))
-        positions, self._ped_targets, self._ped_speeds = self._world.routes.sample(random_state)
-        if self._world.routes.count:
+        if self._routes.count:
             data.qpos[idx.ped_qpos] = positions[0]
             data.qvel[idx.ped_qvel] = 0.0
             data.ctrl[idx.ped_ctrl] = 0.0
@@ -148,6 +175,20 @@ class Navigate(composer.Task):
         self._previous[:] = Macro.WAIT
         self._settle(physics)
         self._compute_observation(physics.model.ptr, data, collided=np.zeros(1, bool))
+
+    def _switch_maze(self, physics, random_state):
+        """This episode's maze (a new one every ``layout_every`` episodes) switched on in the model: composer
+        recompiles the physics at every reset, so the fields are set every episode."""
+        if not 0 <= self._episodes_on_layout < self._layout_every:
+            self._layout, self._episodes_on_layout = self._mazes.draw(random_state), 0
+            self._start_yaw = start_heading(self._layout)
+            self._start_geodesic = float(self._layout.geodesic_distance(self._layout.start_xy))
+        self._episodes_on_layout += 1
+        model = physics.model.ptr
+        self._world.switch(model, self._layout, self._index)
+        self._routes.set_world(0, self._layout)
+        for site, xy in zip(self._index.marker_sites, (self._layout.goal_xy, self._layout.start_xy)):
+            model.site_pos[site, :2] = xy
 
     def place_robot(self, physics, xy, yaw: float | None = None, quat=None, settle: bool = False):
         """Put the robot at ``xy`` (standing height, zero velocity) facing ``yaw`` or with orientation ``quat``.
@@ -189,13 +230,12 @@ class Navigate(composer.Task):
 
     def _pedestrian_commands(self, data):
         idx = self._index
-        if not self._world.routes.count:
+        if not self._routes.count:
             return
         pos = data.qpos[idx.ped_qpos][None]
         robot_xy = data.qpos[idx.robot_qpos][None, :2]
-        vel, self._ped_targets = self._world.routes.commands(pos, self._ped_targets, self._ped_speeds,
-                                                             self._gait.macro_duration, robot_xy,
-                                                             crowd=self._crowd)
+        vel, self._ped_targets = self._routes.commands(pos, self._ped_targets, self._ped_speeds,
+                                                       self._gait.macro_duration, robot_xy, crowd=self._crowd)
         data.ctrl[idx.ped_ctrl] = vel[0]
 
     def before_step(self, physics, action, random_state):
@@ -300,15 +340,20 @@ def split_options(options: Mapping) -> dict:
 
 
 def load(layout: str | Layout = "simple", seed: int | None = 0, body: str = "quadruped",
-         **options) -> composer.Environment:
+         layouts: Sequence[str | Layout] | Iterator[Layout] | None = None, layout_every: int = 1,
+         max_pedestrians: int | None = None, **options) -> composer.Environment:
     """The guide-dog world as a ``dm_env.Environment`` (a composer environment).
 
     ``layout``: a built-in name, a path, map text or a :class:`Layout`. ``seed`` fixes the pedestrians' speeds
     and phases. ``options`` are fields of :class:`GaitConfig`, :class:`EventConfig`, :class:`LidarConfig`,
     :class:`CrowdConfig` and :class:`ThesisReward` (its fields prefixed ``thesis_``), e.g. ``time_limit=300``,
     ``num_beams=64``, ``thesis_goal=50``, plus ``camera=True`` for the egocentric camera observation.
-    ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`).
+    ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`). ``layouts``, ``layout_every``,
+    ``max_pedestrians``: a new maze every ``layout_every`` episodes from a list (drawn with the seeded random
+    state) or an iterator, wall pool and pedestrian pool switched in this one model (:class:`Navigate`); with
+    the same seed and actions it runs as ``BatchedSimulator(layouts=..., num_envs=1, seed=seed)``.
     """
-    task = Navigate(resolve_layout(layout), body=body, **split_options(options))
+    task = Navigate(resolve_layout(layout), body=body, layouts=layouts, layout_every=layout_every,
+                    max_pedestrians=max_pedestrians, **split_options(options))
     return composer.Environment(task, random_state=seed, legacy_step=False, strip_singleton_obs_buffer_dim=True,
                                 raise_exception_on_physics_error=False)
