@@ -1,6 +1,7 @@
 """Ray (the optional extra): the study's Ray backend against the local one, a killed Ray worker's run resumed from
-its checkpoint, collection on TorchRL's RayCollector (weights and curriculum reach every actor), and the one-line
-errors. One local Ray (2 CPUs) is shared by the tests that need it; without Ray installed those are skipped."""
+its checkpoint, collection on TorchRL's RayCollector (weights and the curriculum's buffer reach every actor), and
+the one-line errors. Training with collector=ray end to end (curriculum starts in every actor): the test of
+docs/scale.md. Without Ray installed the Ray tests are skipped."""
 
 from __future__ import annotations
 
@@ -27,7 +28,6 @@ from guidedog.analysis.study import StudyConfig, plan, run_study
 from guidedog.collectors import make_collector
 from guidedog.config import ConfigError, RunConfig
 from guidedog.envs import resolve_layout
-from guidedog.training import train
 from guidedog.training.envs import build_env
 from guidedog.training.hooks import ResetProbability
 
@@ -79,10 +79,14 @@ def _last_frames(path: Path) -> int:
 
 # ---------------------------------------------------------------------------------------------------- the study
 @needs_ray
-def test_study_on_ray_equals_local_and_a_killed_worker_resumes_from_its_checkpoint(tmp_path, local_ray):
-    """2 algorithms x 2 seeds, locally and on Ray: the same records, statistics and report. On Ray, the worker
-    running q_simple_s0 is SIGKILLed after the run's first checkpoint; Ray retries the task, which resumes the run
-    from that checkpoint, so the run still equals the local one (exact resume) and the frames lost are counted."""
+def test_study_on_ray_equals_local_and_a_killed_worker_resumes_from_its_checkpoint(tmp_path):
+    """2 algorithms x 2 seeds, locally and on Ray (started by the study: 2 CPUs): the same records, statistics
+    and report. On Ray, the worker running q_simple_s0 is SIGKILLed after the run's first checkpoint; Ray retries
+    the task, which resumes the run from that checkpoint, so the run still equals the local one (exact resume)
+    and the frames lost are counted."""
+    import ray
+
+    assert not ray.is_initialized()
     grid = dict(algorithms=["q", "dqn"], layouts=["simple"], seeds=2, total_frames=0, workers=2, formats=["png"],
                 bootstrap=100, overrides=[*TINY, "q.num_envs=8", "q.replay_size=0", "q.total_frames=640",
                                           "q.eval_every=160", "dqn.total_frames=64"])
@@ -125,6 +129,7 @@ def test_study_on_ray_equals_local_and_a_killed_worker_resumes_from_its_checkpoi
     saved = json.loads((out / "study.json").read_text())
     assert saved["config"]["backend"] == "ray" and "backend=ray" in saved["reproduce"]
 
+    assert not ray.is_initialized()  # the study stopped the Ray it started
     again = execute_ray(plan(cfg), cfg, log=lambda *_: None)  # finished runs are skipped on Ray too
     assert sorted(again["skipped"]) == sorted(local["runs"]["ran"]) and not again["ran"]
 
@@ -168,22 +173,6 @@ def test_ray_collector_pushes_weights_and_curriculum_to_every_actor(local_ray):
                 assert torch.allclose(batch[actor]["reset_probability"], torch.tensor(probability))
     finally:
         collector.shutdown()
-
-
-@needs_ray
-def test_the_curriculum_reaches_every_ray_collector(tmp_path, local_ray):
-    """As the multi-process test in test_training: annealed 1 -> 0 with collector=ray and 2 actors, early
-    episodes start anywhere, late ones only at the fixed start (in every actor)."""
-    summary = train("q", layout="simple", num_envs=2, collector="ray", num_collectors=2, total_frames=256,
-                    time_limit=8, train_time_limit=2, curriculum_start=1.0, curriculum_end=0.0, curriculum_frames=64,
-                    curriculum_cells="free", eval_episodes=1, progress=False, media=False, run_dir=str(tmp_path))
-    records = rows(tmp_path / "episodes.csv")
-    assert summary["frames"] == 256 and len(records) == 128
-    fixed = float(records[-1]["start_distance"])
-    early = {float(r["start_distance"]) for r in records if int(r["frames"]) <= 16}
-    late = {float(r["start_distance"]) for r in records if int(r["frames"]) > 96}
-    assert len(early) > 3 and late == {fixed}
-    assert json.loads((tmp_path / "config.json").read_text())["collector"] == "ray"
 
 
 # ---------------------------------------------------------------------------------------------------- errors
@@ -247,9 +236,8 @@ def test_bad_backend_address_and_collector_settings_are_one_line_errors(tmp_path
         RunConfig(num_collectors=2)
     with pytest.raises(ValueError, match="collector must be one of local | ray"):
         make_collector(lambda: None, None, frames_per_batch=4, collector="spark")
-    if HAS_RAY:  # the recipe: one line, nothing written
-        done = subprocess.run([sys.executable, "recipes/compare.py", "backend=ray", "address=nowhere",
-                               "algorithms=[q]", "seeds=1", f"out={tmp_path / 's'}"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=120)
-        assert done.returncode == 1 and done.stderr.strip().splitlines()[-1].startswith("error: address='nowhere': ")
+    if HAS_RAY:  # the study: an error before anything is written
+        with pytest.raises(ConfigError, match="address='nowhere': expected auto"):
+            run_study(StudyConfig(backend="ray", address="nowhere", algorithms=["q"], seeds=1,
+                                  out=str(tmp_path / "s")), log=lambda *_: None)
         assert not (tmp_path / "s").exists()

@@ -34,6 +34,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from guidedog.analysis.processes import _launch, _on_sigterm, _Terminated, prepare, record_failure
+from guidedog.collectors.ray_runtime import init_ray
 from guidedog.config import ConfigError
 from guidedog.errors import require_ray
 
@@ -47,10 +48,10 @@ class RunInterrupted(Exception):
 
 
 # ---------------------------------------------------------------------------------------------------- address
-def check_address(address: str) -> str:
+def check_address(address: str, reach: bool = True) -> str:
     """``''`` (start Ray here), ``auto``, ``ray://HOST:PORT`` or ``HOST:PORT``; anything else is a one-line error.
-    A host and port are tried with a plain TCP connect first, so an unreachable cluster is an error in seconds
-    (Ray itself waits for a minute or more)."""
+    With ``reach``, a host and port are tried with a plain TCP connect first, so an unreachable cluster is an error
+    in seconds (Ray itself waits for a minute or more)."""
     address = address.strip()
     if address in ("", "auto"):
         return address
@@ -58,6 +59,8 @@ def check_address(address: str) -> str:
     if not match or not 0 < int(match.group(2)) < 65536:
         raise ConfigError(f"address={address!r}: expected auto, ray://HOST:PORT (Ray Client) or HOST:PORT (the "
                          "head node's GCS, from a machine of the cluster)")
+    if not reach:
+        return address
     parts = urlsplit(address if "://" in address else f"tcp://{address}")
     try:
         with socket.create_connection((parts.hostname, parts.port), timeout=5):
@@ -74,28 +77,22 @@ def preflight(cfg) -> str:
     ray = require_ray("backend=ray")
     if cfg.workers < 1:
         raise ConfigError("workers must be at least 1")
-    if ray.is_initialized():
-        return cfg.address
+    if ray.is_initialized():  # used as it is (a library caller's own Ray); the address must still be well formed
+        return check_address(cfg.address, reach=False)
     return check_address(cfg.address or os.environ.get("RAY_ADDRESS", ""))
 
 
 def connect(cfg):
     """Ray, connected: an already initialised Ray in this process is used as it is; ``address=''`` starts one
-    here with ``workers * cpus_per_run`` CPUs (or joins ``RAY_ADDRESS`` if that is set); else the cluster at
-    ``address``. Returns ``(ray, started)``: ``started`` when this call initialised it (shut down at the end)."""
+    here with ``workers * cpus_per_run`` CPUs (or joins ``RAY_ADDRESS``, or a ``ray start`` on this machine);
+    else the cluster at ``address``. Returns ``(ray, started)``: ``started`` when this call initialised it (shut
+    down at the end)."""
     address = preflight(cfg)
-    ray = require_ray("backend=ray")
-    if ray.is_initialized():
-        return ray, False
-    options = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level="warning")
     try:
-        if address:
-            ray.init(address=address, **options)
-        else:
-            ray.init(num_cpus=cfg.workers * cfg.cpus_per_run, **options)
+        started = init_ray("backend=ray", num_cpus=cfg.workers * cfg.cpus_per_run, address=address)
     except ConnectionError as e:
         raise ConfigError(f"address={address}: {' '.join(str(e).split())}") from None
-    return ray, True
+    return require_ray("backend=ray"), started
 
 
 # ---------------------------------------------------------------------------------------------------- the task

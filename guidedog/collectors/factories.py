@@ -24,8 +24,6 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from guidedog.errors import require_ray
-
 __all__ = ["COLLECTORS", "make_collector", "make_replay_buffer"]
 
 COLLECTORS = ("local", "ray")
@@ -75,8 +73,8 @@ def make_collector(
             of ``num_collectors`` Ray actors (1 CPU each), each building its own env from ``create_env_fn`` and
             running a :class:`Collector` with a copy of ``policy``; batches are ``[num_collectors, N, T]``
             (``frames_per_batch`` split evenly over them, each share rounded up to whole env steps). Ray is
-            started in this process if it is not running (on this machine, or joining ``RAY_ADDRESS``) and
-            stopped at ``shutdown()``.
+            started in this process if it is not running (on this machine, or joining ``RAY_ADDRESS`` or a
+            ``ray start`` here) and stays up for later collectors (``ray.shutdown()`` stops it).
             Call ``collector.update_policy_weights_()`` after each update, as with several workers: every actor
             gets the policy's parameters and buffers (the curriculum's reset probability is one).
         **kwargs: passed to the TorchRL class (``max_frames_per_traj``, ``postproc``, ``replay_buffer``,
@@ -165,14 +163,12 @@ def _make_ray_collector(create_env_fn, policy, frames_per_batch: int, total_fram
         raise ValueError(f"frames_per_batch must be positive, got {frames_per_batch}")
     frames_per_batch = -(-frames_per_batch // len(env_fns)) * len(env_fns)  # an equal share each (rounded up,
     # as each actor's Collector rounds its share up to whole steps of its env, like MultiSyncCollector's workers)
-    require_ray("collector=ray")
+    from guidedog.collectors.ray_runtime import init_ray
+
+    # a Ray on this machine has enough logical CPUs that every actor is placed (the OS shares the cores)
+    init_ray("collector=ray", num_cpus=max(os.cpu_count() or 1, len(env_fns)))
     from torchrl.collectors.distributed import RayCollector  # imports ray: only here
 
-    if os.environ.get("RAY_ADDRESS"):
-        init = {"address": os.environ["RAY_ADDRESS"]}
-    else:  # a Ray on this machine; enough logical CPUs that every actor is placed (the OS shares the cores)
-        init = {"num_cpus": max(os.cpu_count() or 1, len(env_fns))}
-    init.update(include_dashboard=False, log_to_driver=False, logging_level="warning")
     kwargs = dict(kwargs)
     collector_kwargs = {"auto_register_policy_transforms": False, **kwargs.pop("collector_kwargs", {})}
     collector = RayCollector(
@@ -180,7 +176,6 @@ def _make_ray_collector(create_env_fn, policy, frames_per_batch: int, total_fram
         total_frames=total_frames if total_frames > 0 else sys.maxsize,  # its -1 would collect nothing
         device=device, init_random_frames=init_random_frames, exploration_type=exploration_type,
         split_trajs=split_trajs, collector_class=Collector, collector_kwargs=collector_kwargs, sync=True,
-        ray_init_config={**init, **kwargs.pop("ray_init_config", {})},
         remote_configs=kwargs.pop("remote_configs", {"num_cpus": 1}), **kwargs)
     if isinstance(policy, nn.Module):
         collector.update_policy_weights_()  # connects the weight sync; the actors start from these weights

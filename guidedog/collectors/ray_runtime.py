@@ -1,0 +1,37 @@
+"""Starting (or joining) Ray for ``collector=ray`` and the study's ``backend=ray``, imported only by them.
+
+Why not just ``ray.init(num_cpus=...)``: on a machine where ``ray start`` is already running (a one-node cluster,
+or a cluster node), Ray refuses ``num_cpus`` for a cluster it joins; a Ray started here joins that cluster.
+"""
+
+from __future__ import annotations
+
+import os
+
+from guidedog.errors import require_ray
+
+QUIET = {"include_dashboard": False, "log_to_driver": False, "logging_level": "warning"}
+
+
+def init_ray(feature: str, num_cpus: int | None = None, address: str = "") -> bool:
+    """Ray initialised in this process; True if this call did it (False: it already was). ``address``: ''
+    starts Ray here with ``num_cpus`` CPUs (or joins ``RAY_ADDRESS``, or the Ray that ``ray start`` runs on this
+    machine); else ``auto``, ``HOST:PORT`` or ``ray://HOST:PORT``. ``feature`` names what needs Ray in the
+    one-line error when it is not installed."""
+    ray = require_ray(feature)
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS", "")
+    if address:
+        ray.init(address=address, **QUIET)
+        return True
+    try:
+        ray.init(num_cpus=num_cpus, **QUIET)
+    except ValueError as e:  # a Ray started by `ray start` runs here: join it as it is
+        if "existing cluster" not in str(e):
+            raise
+        ray.init(**QUIET)
+    return True
+
+
+__all__ = ["init_ray"]
