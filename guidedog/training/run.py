@@ -55,6 +55,8 @@ def resolve_config(algorithm: Algorithm, base, overrides: dict):
     cfg = apply_overrides(base, overrides)
     if cfg.algorithm != algorithm.name:
         cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
+    if getattr(cfg, "collector", "local") == "ray":
+        require_ray("collector=ray")  # a one-line error naming the extra, before any run folder is made
     if not cfg.resume:
         return cfg
     path = Path(cfg.resume)
@@ -84,8 +86,6 @@ def make_trainer(cfg, algorithm: Algorithm | None = None, hooks: Sequence[Hook] 
     """The trainer of a run (resumed from its checkpoint when ``cfg.resume``) and its locked folder."""
     algorithm = algorithm or get_algorithm(cfg.algorithm)
     layout = resolve_layout(cfg.layout)
-    if cfg.collector == "ray":
-        require_ray("collector=ray")  # before the run folder is made
     folder = open_folder(cfg)
     try:
         torch.manual_seed(cfg.seed)
