@@ -53,7 +53,8 @@ def bench_raw(sim, seconds: float) -> float:
     qpos = sim.batch.bind("qpos")[:, sim.index.robot_qpos]
     for k in range(8):
         actions = rng.integers(0, len(Macro), size=n)
-        controls[k][:, :, sim.index.robot_ctrl] = sim.body.macro(actions, qpos, actions, np.zeros((n, 3)))[0]
+        controls[k][:, :, sim.index.robot_ctrl] = sim.body.macro(actions, qpos, actions, np.zeros((n, 3)),
+                                                                 np.zeros(n, dtype=bool))[0]
     state = {"k": 0}
 
     def macro():
@@ -118,7 +119,8 @@ def bench_gym(layout: str, seconds: float) -> float:
 
 def bench_mazes(num_envs: int, seconds: float) -> None:
     """One fixed generated maze (merged wall boxes) against the per-cell wall pool with that maze, and a stream
-    with a new maze every episode (100-macro episodes, so resets happen), in one run."""
+    with a new maze every episode (100-macro episodes, so resets happen), in one run: static mazes, then mazes
+    with 2 pedestrians (the pool then also holds 2 pedestrian bodies, routes per sub-env)."""
     from guidedog.envs import mazes
 
     def world(**kw):
@@ -126,12 +128,15 @@ def bench_mazes(num_envs: int, seconds: float) -> None:
         env.reset()
         return env
 
-    fixed = bench_env(world(layout=mazes.generate(1)), seconds)
-    pool = bench_env(world(layouts=[mazes.generate(1)]), seconds)
-    stream = bench_env(world(layouts=mazes.stream(seed=0)), seconds)
-    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes: one fixed maze {fixed:.0f} macro-steps/s; the wall "
-          f"pool with that maze {pool:.0f} ({pool / fixed:.0%}); a stream, a new maze every episode {stream:.0f} "
-          f"({stream / fixed:.0%}; target >= 90%)")
+    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes (macro-steps/s; target: a stream >= 90% of one fixed "
+          "maze)")
+    for label, knobs in (("static", {}), ("2 pedestrians", {"pedestrians": 2})):
+        fixed = bench_env(world(layout=mazes.generate(1, **knobs)), seconds)
+        pool = bench_env(world(layouts=[mazes.generate(1, **knobs)]), seconds)
+        stream = bench_env(world(layouts=mazes.stream(seed=0, **knobs)), seconds)
+        print(f"  {label:<14} one fixed maze {fixed:7.0f}; the wall pool with that maze {pool:7.0f} "
+              f"({pool / fixed:.0%}); a stream, a new maze every episode {stream:7.0f} ({stream / fixed:.0%})",
+              flush=True)
 
 
 def bench_bodies(layout: str, sizes: list[int], fast_sizes: list[int], seconds: float) -> None:

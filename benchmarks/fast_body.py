@@ -5,7 +5,12 @@ walls, playing the same random macro sequences. Per (previous macro, macro), the
 lateral displacement and yaw change in the frame of its start are averaged.
 
 - ``--fit``: prints the quadruped's means and standard deviations as the Python arrays ``_MEAN`` / ``_STD`` of
-  ``guidedog/envs/fast_body.py`` (paste them there).
+  ``guidedog/envs/fast_body.py`` (paste them there), and the contact tables ``_CONTACT_MEAN`` / ``_CONTACT_STD``:
+  random macros from random free cells of 6 training-stream mazes, the macros that start in contact (the macro
+  before collided), per (previous, macro): the quadruped's mean plus one correction (the quadruped's mean minus
+  what the fast body realises commanding it, walls included), and the quadruped's spread.
+- in contact (always, informative): per macro, the mean displacement of macros that start in contact, and the
+  share of macros that collide, quadruped against fast body, same protocol.
 - the check (always): mean forward displacement and mean yaw change of every (previous, macro) pair of the fast
   body within 5% of the quadruped's (pairs whose quadruped mean is under 1 cm or 1 degree are compared in
   absolute terms: within 5 mm / 0.5 degree), and the scripted A* follower's median steps to the goal on
@@ -60,6 +65,43 @@ def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
         moves[:, k] = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
                                 np.angle(np.exp(1j * (yaw1 - yaw0)))], axis=-1)
     return moves
+
+
+def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray:
+    """Random macros (55% forward, 20% each turn, 5% wait) from random free cells of ``mazes_`` (training-stream
+    mazes, never the held-out sets): rows of (previous macro, macro, the macro before collided, forward, lateral,
+    yaw) for every macro."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for k, maze in enumerate(mazes_):
+        sim = ge.BatchedSimulator(maze, num_envs=sims, seed=k, body=body, time_limit=macros + 1,
+                                  reset=ge.ResetDistribution(mode="band", probability=1.0))
+        obs = sim.reset()
+        previous, touching = np.full(sims, int(Macro.WAIT)), np.zeros(sims, dtype=bool)
+        for _ in range(macros):
+            actions = rng.choice(len(Macro), size=sims, p=[0.55, 0.2, 0.2, 0.05])
+            xy0, yaw0 = obs["gps"], np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+            obs = sim.step(actions)
+            d = obs["gps"] - xy0
+            c, s = np.cos(yaw0), np.sin(yaw0)
+            yaw1 = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+            rows.append(np.column_stack([previous, actions, touching, c * d[:, 0] + s * d[:, 1],
+                                         -s * d[:, 0] + c * d[:, 1], np.angle(np.exp(1j * (yaw1 - yaw0)))]))
+            previous, touching = actions, obs["collision"][:, 0].copy()
+    return np.concatenate(rows)
+
+
+def contact_stats(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, std and count per (previous, macro) of the macros that start in contact (the macro before collided)."""
+    mean, std, count = np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.zeros((4, 4), dtype=int)
+    touching = rows[rows[:, 2] == 1]
+    for p in range(4):
+        for a in range(4):
+            sel = touching[(touching[:, 0] == p) & (touching[:, 1] == a), 3:]
+            count[p, a] = len(sel)
+            if len(sel):
+                mean[p, a], std[p, a] = sel.mean(axis=0), sel.std(axis=0)
+    return mean, std, count
 
 
 def pair_stats(actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -120,6 +162,9 @@ def main(argv=None) -> int:
     parser.add_argument("--sims", type=int, default=256)
     parser.add_argument("--macros", type=int, default=60)
     parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--maze-sims", type=int, default=64, help="robots per training maze of the contact protocol")
+    parser.add_argument("--heldout", type=int, default=12, help="also the follower on this many mazes of each "
+                        "held-out set (4 seeds each; informative, no target)")
     args = parser.parse_args(argv)
 
     rng = np.random.default_rng(0)
@@ -132,6 +177,11 @@ def main(argv=None) -> int:
         print("# python benchmarks/fast_body.py --fit " + f"--sims {args.sims} --macros {args.macros}")
         print(literal("_MEAN", q_mean))
         print(literal("_STD", q_std))
+    if args.fit:
+        import guidedog.envs.fast_body as fast_body
+        from guidedog.envs import mazes
+
+        fast_body._MEAN[...], fast_body._STD[...] = q_mean, q_std  # this process's fast body: the new fit
     fast = macro_moves("fast", actions)
     f_mean, f_std, _ = pair_stats(actions, fast)
 
@@ -153,6 +203,26 @@ def main(argv=None) -> int:
         print(f"  {name:<8s} {q_std[..., axis].mean():.5f} -> {f_std[..., axis].mean():.5f}")
     print(f"  samples per pair: {count.min()}-{count.max()}")
 
+    from guidedog.envs import mazes
+
+    train = [mazes.generate(seed) for seed in range(6)]  # the training stream's generator, never a held-out set
+    q_rows = contact_moves("quadruped", train, args.maze_sims, 80)
+    q_contact, q_contact_std, _ = contact_stats(q_rows)
+    if args.fit:
+        fast_body._CONTACT_MEAN[...], fast_body._CONTACT_STD[...] = q_contact, q_contact_std
+        realised, _, _ = contact_stats(contact_moves("fast", train, args.maze_sims, 80))
+        fast_body._CONTACT_MEAN[...] = q_contact + (q_contact - realised)
+        print(literal("_CONTACT_MEAN", fast_body._CONTACT_MEAN))
+        print(literal("_CONTACT_STD", q_contact_std))
+    f_rows = contact_moves("fast", train, args.maze_sims, 80)
+    print("\nrandom macros from random cells of 6 training mazes: share of macros that collide, quadruped -> fast: "
+          f"{q_rows[:, 2].mean():.3f} -> {f_rows[:, 2].mean():.3f}")
+    print("macros that start in contact, mean forward / lateral [m] / yaw [rad], quadruped -> fast:")
+    for a in Macro:
+        q = q_rows[(q_rows[:, 2] == 1) & (q_rows[:, 1] == a), 3:].mean(axis=0)
+        f = f_rows[(f_rows[:, 2] == 1) & (f_rows[:, 1] == a), 3:].mean(axis=0)
+        print(f"  {a.name:<10s} " + "  ".join(f"{x:+.4f} -> {y:+.4f}" for x, y in zip(q, f)))
+
     print("\nscripted A* follower from the fixed start (target: median steps within 10%)")
     for layout, options in (("simple", {}), ("dynamic", {}), ("dynamic", {"pedestrian_avoidance": "sidestep"})):
         q_steps, q_success, q_coll = follower_steps("quadruped", layout, args.episodes, **options)
@@ -162,6 +232,21 @@ def main(argv=None) -> int:
               f"fast {f_steps:.0f} steps, success {f_success:.0%}, {f_coll:.1f} collisions/ep")
         report(f"{name} follower median steps fast/quadruped", f_steps / q_steps, "",
                abs(f_steps / q_steps - 1) <= 0.10 if not options else None, "0.90-1.10" if not options else "")
+    if args.heldout:
+        from guidedog.envs import mazes
+
+        print(f"\nscripted A* follower on the first {args.heldout} mazes of each held-out set, 4 seeds each "
+              "(pedestrians: sidestep), per body: median over mazes of the median steps, success, collisions/ep")
+        for name in ("heldout_static", "heldout_dynamic"):
+            rows = {body: [follower_steps(body, maze, 4, pedestrian_avoidance="sidestep")
+                           for maze in mazes.heldout(name)[:args.heldout]] for body in ("quadruped", "fast")}
+            q, f = np.array(rows["quadruped"]), np.array(rows["fast"])
+            both = np.isfinite(q[:, 0]) & np.isfinite(f[:, 0])
+            ratio = np.median(f[both, 0] / q[both, 0]) if both.any() else float("nan")
+            print(f"  {name}: quadruped {np.nanmedian(q[:, 0]):.0f} steps, success {q[:, 1].mean():.0%}, "
+                  f"{q[:, 2].mean():.1f} collisions/ep; fast {np.nanmedian(f[:, 0]):.0f} steps, success "
+                  f"{f[:, 1].mean():.0%}, {f[:, 2].mean():.1f} collisions/ep; median per-maze steps ratio "
+                  f"fast/quadruped {ratio:.2f}")
     print(f"\n{sum(RESULTS)}/{len(RESULTS)} PASS")
     return 0 if all(RESULTS) else 1
 

@@ -1,11 +1,14 @@
 """Training throughput of each algorithm next to the env-only rate and Stable-Baselines3 PPO, in one run.
 
     python benchmarks/train_throughput.py [--layout dynamic] [--num-envs 16] [--frames 8192] [--soak 40000]
+        [--body fast] [--algorithms ppo] [--set frames_per_batch=8192 minibatch_size=1024]
 
 Prints frames/s of q, dqn and ppo training on their recipe defaults (evaluation time excluded), the env-only
 rate (random actions through the same transforms and collector), Stable-Baselines3 PPO with the same network
 sizes on the gymnasium adapter (16 envs in a DummyVecEnv, as an SB3 user would; skipped if SB3 is missing:
 ``pip install -e .[bench]``), the ratios, and the resident memory over a longer PPO run (flat = no leak).
+``--body fast`` measures the fast body (issue 14's target: PPO >= 60% of its env-only rate); ``--set`` applies
+config overrides (``key=value``) to every algorithm measured, e.g. the larger batches the fast body wants.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from torchrl.envs.utils import RandomPolicy
 
 from guidedog.algorithms import get_algorithm
 from guidedog.collectors import make_collector
+from guidedog.config import apply_overrides
 from guidedog.envs import resolve_layout
 from guidedog.training import Hook, make_trainer
 from guidedog.training.envs import build_env
@@ -31,11 +35,14 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+OVERRIDES: dict[str, str] = {}  # --body and --set: applied to every config this benchmark builds
+
+
 def config(name: str, layout: str, num_envs: int, frames: int, run_dir: str):
     cfg = get_algorithm(name).default_config(layout=layout, num_envs=num_envs, total_frames=frames, eval_every=0,
                                              eval_episodes=1, time_limit=600, progress=False, media=False,
                                              run_dir=run_dir)
-    return cfg
+    return apply_overrides(cfg, OVERRIDES)
 
 
 class Clock(Hook):
@@ -105,24 +112,34 @@ def main():
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--frames", type=int, default=8192)
     parser.add_argument("--soak", type=int, default=40_000, help="frames of the memory run (0: skip)")
+    parser.add_argument("--body", default="quadruped", choices=("quadruped", "fast"))
+    parser.add_argument("--algorithms", nargs="+", default=["q", "dqn", "ppo"])
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    parser.add_argument("--no-sb3", action="store_true", help="skip Stable-Baselines3")
     args = parser.parse_args()
+    OVERRIDES.update(body=args.body, **dict(item.split("=", 1) for item in args.set))
     torch.set_num_threads(1)
     n, frames = args.num_envs, args.frames
-    print(f"layout={args.layout} num_envs={n} frames={frames} cores={os.cpu_count()}")
+    print(f"layout={args.layout} num_envs={n} frames={frames} cores={os.cpu_count()} body={args.body} "
+          f"overrides={args.set}")
     env_rate = env_only_rate(args.layout, n, frames)
     print(f"{'env only (random actions, same transforms + collector)':<58} {env_rate:8.0f} frames/s")
     rates = {}
-    for name in ("q", "dqn", "ppo"):
+    for name in args.algorithms:
         rates[name] = train_rate(name, args.layout, n, frames)
         print(f"{name + ' training (recipe defaults, eval excluded)':<58} {rates[name]:8.0f} frames/s "
               f"({rates[name] / env_rate:.0%} of env only)", flush=True)
-    sb3 = sb3_rate(args.layout, n, frames)
+    sb3 = None if args.no_sb3 or args.body != "quadruped" else sb3_rate(args.layout, n, frames)
+    if "ppo" not in rates:
+        return
     if sb3 is None:
-        print("stable-baselines3 not installed: pip install -e .[bench]")
+        print("stable-baselines3: skipped" if args.no_sb3 or args.body != "quadruped"
+              else "stable-baselines3 not installed: pip install -e .[bench]")
     else:
         print(f"{'Stable-Baselines3 PPO, same sizes, DummyVecEnv of gym envs':<58} {sb3:8.0f} frames/s")
         print(f"guidedog PPO / SB3 PPO: {rates['ppo'] / sb3:.2f}x")
-    print(f"targets: PPO >= 85% of env only ({rates['ppo'] / env_rate:.0%}); PPO >= 2x SB3 PPO"
+    share = 0.85 if args.body == "quadruped" else 0.60
+    print(f"targets: PPO >= {share:.0%} of env only ({rates['ppo'] / env_rate:.0%}); PPO >= 2x SB3 PPO"
           + ("" if sb3 is None else f" ({rates['ppo'] / sb3:.2f}x)"))
     if args.soak:
         samples = []

@@ -129,3 +129,27 @@ def test_gym_and_torchrl_take_the_body():
     tenv = ge.make_env("simple", num_envs=2, seed=0, body="fast")
     check_env_specs(tenv)
     assert tenv.sim.body.name == "fast"
+
+
+def test_a_macro_that_starts_in_contact_uses_the_contact_tables():
+    free = np.zeros((4, 4, 3))
+    free[:, Macro.FORWARD, 0] = 0.1
+    touching = np.zeros((4, 4, 3))
+    touching[:, Macro.FORWARD, 2] = 0.2  # in contact, FORWARD only turns the body: a made-up table, easy to see
+    motion = FastMotion(mean=free, std=np.zeros((4, 4, 3)), contact_mean=touching, contact_std=np.zeros((4, 4, 3)),
+                        noise=False)
+    move = motion.displacement(np.array([0, 0]), np.array([0, 0]), np.zeros((2, 3)), np.array([False, True]))
+    np.testing.assert_array_equal(move, [[0.1, 0, 0], [0, 0, 0.2]])
+    sim = ge.BatchedSimulator(CORRIDOR, num_envs=1, seed=0, body="fast")
+    sim.body.motion = motion
+    sim.reset()
+    sim.place_robot([0], (1.8, -0.25), 0.0)  # its front 5 cm from the east wall: the next macro touches it
+    obs = sim.step(np.array([Macro.FORWARD]))
+    assert obs["collision"][0, 0]
+    yaw0, x0 = np.arctan2(obs["heading"][0, 1], obs["heading"][0, 0]), obs["gps"][0, 0]
+    obs = sim.step(np.array([Macro.FORWARD]))
+    yaw1 = np.arctan2(obs["heading"][0, 1], obs["heading"][0, 0])
+    assert 0.1 < yaw1 - yaw0 <= 0.2 + 1e-9  # it turns (its corner against the wall holds it back a little) ...
+    assert obs["gps"][0, 0] < x0 + 0.005  # ... and does not walk on (its corner pushes it back off the wall)
+    with pytest.raises(ValueError, match="both contact_mean and contact_std"):
+        FastMotion(contact_std=None)

@@ -49,8 +49,8 @@ class QuadrupedBody:
         """(N, 7) free-joint qpos -> xy (N, 2), wxyz quaternion (N, 4)."""
         return qpos[:, :2], qpos[:, 3:7]
 
-    def macro(self, actions: np.ndarray, qpos: np.ndarray, previous: np.ndarray,
-              normals: np.ndarray) -> tuple[np.ndarray, None]:
+    def macro(self, actions: np.ndarray, qpos: np.ndarray, previous: np.ndarray, normals: np.ndarray,
+              contact: np.ndarray) -> tuple[np.ndarray, None]:
         """(N, steps_per_macro, 12) actuator targets of the macros ``actions``, and no velocity to set."""
         return self.tables[actions], None
 
@@ -89,14 +89,14 @@ class FastBodyDriver:
         """(N, 3) planar qpos -> xy (N, 2), wxyz quaternion (N, 4)."""
         return qpos[:, :2], yaw_quat(qpos[:, 2])
 
-    def macro(self, actions: np.ndarray, qpos: np.ndarray, previous: np.ndarray,
-              normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def macro(self, actions: np.ndarray, qpos: np.ndarray, previous: np.ndarray, normals: np.ndarray,
+              contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, steps, 3) velocity commands (x, y in m/s, world frame; yaw in rad/s), held over the macro, and the
         (N, 3) joint velocities to start it with (the same).
 
         ``qpos`` (N, 3) the joints at the macro's start, ``previous`` (N,) the macro before, ``normals`` (N, 3)
-        the episode's standard-normal draws for this macro."""
-        move = self.motion.displacement(previous, actions, normals)  # (N, 3) forward, lateral, yaw
+        the episode's standard-normal draws for this macro, ``contact`` (N,) whether the macro before collided."""
+        move = self.motion.displacement(previous, actions, normals, contact)  # (N, 3) forward, lateral, yaw
         c, s = np.cos(qpos[:, 2]), np.sin(qpos[:, 2])
         velocity = np.stack([c * move[:, 0] - s * move[:, 1], s * move[:, 0] + c * move[:, 1], move[:, 2]],
                             axis=-1) / self.gait.macro_duration

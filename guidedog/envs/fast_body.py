@@ -6,8 +6,10 @@ contact sensors, events, rewards) and swaps the walker, as dm_control's locomoti
 footprint-sized box on slide-x, slide-y and hinge-z joints driven by velocity actuators, 3 physics steps a
 macro. What a macro does comes from a model fitted on the quadruped (:class:`FastMotion`): the mean and spread
 of the forward displacement, lateral drift and yaw change of each macro, conditioned on the previous macro
-(forward-after-forward differs from forward-after-turn). Collisions are real MuJoCo contacts of the box with
-walls and pedestrians, the LiDAR the same ray cast from the same height.
+(forward-after-forward differs from forward-after-turn) and on whether the robot is touching something (the
+macro before collided: the trotting quadruped then barely advances, its toes catch, and it backs off as it
+turns). Collisions are real MuJoCo contacts of the box with walls and pedestrians, the LiDAR the same ray cast
+from the same height.
 
 Geometry (measured on the quadruped by ``benchmarks/fast_body.py``): standing, the toe spheres' outer edges
 lie 0.149 m from the torso's centre along x and y (0.157 m at most while walking), the torso's centre 0.147 m
@@ -61,32 +63,65 @@ _STD = np.array([
     [[0.00461, 0.00299, 0.04058], [0.00299, 0.00128, 0.03876],
      [0.00426, 0.00081, 0.03778], [0.00085, 0.00043, 0.00769]],
 ])
+# Macros that start in contact (the macro before collided), fitted by the same command on 6 training-stream mazes
+# (random free-cell starts, random macros): the quadruped's mean displacement per (previous, macro) in contact,
+# plus one correction (its difference from what the fast body then realised, walls included), and its spread.
+_CONTACT_MEAN = np.array([
+    [[0.00949, 0.00040, 0.00648], [-0.00321, -0.00878, 0.16208],
+     [-0.00785, 0.01761, -0.19761], [-0.00058, 0.00415, -0.05308]],
+    [[0.01684, -0.00574, -0.09741], [-0.01727, -0.02087, 0.23300],
+     [-0.00978, -0.00743, -0.35419], [-0.00589, -0.00538, -0.00692]],
+    [[0.01403, 0.00037, 0.15373], [-0.00272, 0.00636, 0.29275],
+     [-0.01596, 0.01966, -0.25572], [-0.00185, 0.00341, -0.04741]],
+    [[0.01439, 0.00067, 0.03061], [-0.00246, -0.00870, 0.24865],
+     [-0.00800, 0.01024, -0.20573], [0.00099, -0.00004, -0.00200]],
+])
+_CONTACT_STD = np.array([
+    [[0.01028, 0.00509, 0.09192], [0.00713, 0.00475, 0.07129],
+     [0.00718, 0.00497, 0.07608], [0.00620, 0.00237, 0.03680]],
+    [[0.00983, 0.00530, 0.08678], [0.00778, 0.00786, 0.07674],
+     [0.00622, 0.00556, 0.05781], [0.00309, 0.00240, 0.02144]],
+    [[0.00911, 0.00454, 0.06972], [0.00307, 0.00488, 0.02499],
+     [0.00675, 0.00740, 0.07906], [0.00195, 0.00203, 0.00920]],
+    [[0.00813, 0.00474, 0.10314], [0.00522, 0.00502, 0.05541],
+     [0.00501, 0.00638, 0.06505], [0.00098, 0.00068, 0.00131]],
+])
 
 
 @dataclass(frozen=True)
 class FastMotion:
     """What each macro does to the body: ``mean[prev, macro]`` and ``std[prev, macro]`` of (forward, lateral,
-    yaw) per macro, in the macro's start frame. Noise: independent normals scaled by ``std`` (``noise=False``:
-    the means only)."""
+    yaw) per macro, in the macro's start frame, and ``contact_mean`` / ``contact_std`` for a macro that starts in
+    contact (None: the free tables always). Noise: independent normals scaled by the std (``noise=False``: the
+    means only)."""
 
     mean: np.ndarray = field(default_factory=lambda: _MEAN.copy())
     std: np.ndarray = field(default_factory=lambda: _STD.copy())
+    contact_mean: np.ndarray | None = field(default_factory=lambda: _CONTACT_MEAN.copy())
+    contact_std: np.ndarray | None = field(default_factory=lambda: _CONTACT_STD.copy())
     noise: bool = True
 
     def __post_init__(self):
-        for name in ("mean", "std"):
+        if (self.contact_mean is None) != (self.contact_std is None):
+            raise ValueError("give both contact_mean and contact_std, or neither")
+        for name in ("mean", "std", *(("contact_mean", "contact_std") if self.contact_mean is not None else ())):
             value = np.asarray(getattr(self, name), dtype=float)
             if value.shape != (len(Macro), len(Macro), 3) or not np.isfinite(value).all():
                 raise ValueError(f"fast body motion {name} must be finite with shape (4, 4, 3), got {value.shape}")
-        if (np.asarray(self.std) < 0).any():
+        spreads = [self.std] + ([self.contact_std] if self.contact_std is not None else [])
+        if any((np.asarray(std) < 0).any() for std in spreads):
             raise ValueError("fast body motion std must be >= 0")
 
-    def displacement(self, previous: np.ndarray, actions: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """(N, 3) forward, lateral, yaw of this macro for each robot; ``normals`` (N, 3) standard normal draws."""
-        out = np.asarray(self.mean)[previous, actions]
-        if self.noise:
-            out = out + np.asarray(self.std)[previous, actions] * normals
-        return out
+    def displacement(self, previous: np.ndarray, actions: np.ndarray, normals: np.ndarray,
+                     contact: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) forward, lateral, yaw of this macro for each robot; ``normals`` (N, 3) standard normal draws;
+        ``contact`` (N,): the macro before collided, so the contact tables apply (if the model has them)."""
+        mean, std = np.asarray(self.mean)[previous, actions], np.asarray(self.std)[previous, actions]
+        if contact is not None and self.contact_mean is not None and np.any(contact):
+            touching = np.asarray(contact, dtype=bool)[:, None]
+            mean = np.where(touching, np.asarray(self.contact_mean)[previous, actions], mean)
+            std = np.where(touching, np.asarray(self.contact_std)[previous, actions], std)
+        return mean + std * normals if self.noise else mean
 
 
 class FastBody(composer.Entity):

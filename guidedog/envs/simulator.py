@@ -392,7 +392,8 @@ class BatchedSimulator:
         control = self._control
         noise = self._body_noise[np.arange(self.num_envs), np.minimum(self.steps, self._body_noise.shape[1] - 1)]
         control[:, :, idx.robot_ctrl], velocity = self.body.macro(actions, self._qpos[:, idx.robot_qpos],
-                                                                  self.previous_action, noise)
+                                                                  self.previous_action, noise,
+                                                                  self._obs["collision"][:, 0])
         if velocity is not None:
             self._qvel[:, idx.robot_qvel] = velocity
         self.previous_action[:] = actions

@@ -248,7 +248,7 @@ class Navigate(composer.Task):
         data, idx = physics.data.ptr, self._index
         noise = self._noise[min(self._steps, len(self._noise) - 1)][None]
         controls, velocity = self._body.macro(np.array([action]), data.qpos[idx.robot_qpos][None], self._previous,
-                                              noise)
+                                              noise, self._events["collision"])
         self._controls = controls[0]
         if velocity is not None:
             data.qvel[idx.robot_qvel] = velocity[0]
