@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from guidedog.config import ConfigError, RunConfig, option
 from guidedog.envs.bodies import BODIES
-from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, resolve_scales
+from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, OBSERVATION_MODES, resolve_scales
 from guidedog.envs.pedestrians import AVOIDANCE_MODES
 from guidedog.envs.transforms import (
     EpisodeStatistics,
@@ -24,6 +24,9 @@ class NavigationConfig(RunConfig):
     observation_keys: tuple[str, ...] = option(DEFAULT_OBSERVATION_KEYS, "env keys packed, in order and scaled, "
                                                "into the flat observation the networks read (drop gps for a "
                                                "map-free agent)")
+    observation_mode: str = option("", "a preset of observation_keys: gps (the thesis's) | map_free (no absolute "
+                                       "position) | route_hint (map_free + the direction ~1 m down the route); "
+                                       "empty: observation_keys as given", choices=("", *OBSERVATION_MODES))
     reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)",
                          choices=("progress", "thesis"))
     progress_scale: float = option(1.0, "progress reward per metre of geodesic distance gained")
@@ -52,6 +55,12 @@ class NavigationConfig(RunConfig):
     def __post_init__(self):
         super().__post_init__()
         self.observation_keys = tuple(self.observation_keys)
+        if self.observation_mode:
+            preset = OBSERVATION_MODES[self.observation_mode]
+            if self.observation_keys not in (DEFAULT_OBSERVATION_KEYS, preset):
+                raise ConfigError(f"config keys 'observation_mode' ({self.observation_mode}) and 'observation_keys' "
+                                  f"({','.join(self.observation_keys)}) disagree: give one of them")
+            self.observation_keys = preset
         try:
             resolve_scales(self.observation_keys)  # every key needs a scale (guidedog.envs.flat)
         except ValueError as e:

@@ -27,9 +27,10 @@ class GuideDogEnv(EnvBase):
 
     Observation keys, each its own entry at the world's float64 precision (what a network reads is built from
     them by :class:`~guidedog.envs.transforms.FlatObservation`): "lidar", "gps", "heading" (cos, sin), "gyro",
-    "accelerometer", "upright", "velocity", "goal_vector" (egocentric), "touch", "geodesic_distance" (metres to
-    the goal along the grid) and the bool events "collision", "fell", "reached_goal", "timed_out", "diverged"
-    (the physics broke down: the episode ends, the sub-env is reset). The action is
+    "accelerometer", "upright", "velocity", "goal_vector" (egocentric), "route_hint" (the direction, in the
+    robot's frame, to a point ~1 m down the geodesic route), "touch", "geodesic_distance" (metres to the goal along
+    the grid) and the bool events "collision", "fell", "reached_goal", "timed_out", "diverged" (the physics broke
+    down: the episode ends, the sub-env is reset). The action is
     a ``Categorical(len(Macro))`` macro index. Reward: the thesis scheme (:class:`~guidedog.envs.ThesisReward`;
     swap it with a reward transform).
 

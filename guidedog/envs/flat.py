@@ -21,6 +21,14 @@ from guidedog.envs.lidar import LidarConfig
 # The observation of the thesis's experiment (the order of the flat vector): position, heading, goal direction,
 # LiDAR, body state and the "collided last step" bit (without it a blocked step returns the same observation).
 DEFAULT_OBSERVATION_KEYS = ("gps", "heading", "goal_vector", "lidar", "velocity", "gyro", "upright", "collision")
+# Observation modes of issue 15 (config key observation_mode): "gps" is the thesis's; "map_free" has no absolute
+# position (LiDAR, egocentric goal vector, body state, collision bit); "route_hint" adds the direction to a point
+# ~1 m down the geodesic route, as a guide dog that knows the building's floor plan would have.
+OBSERVATION_MODES = {
+    "gps": DEFAULT_OBSERVATION_KEYS,
+    "map_free": ("goal_vector", "lidar", "velocity", "gyro", "upright", "collision"),
+    "route_hint": ("route_hint", "goal_vector", "lidar", "velocity", "gyro", "upright", "collision"),
+}
 
 
 def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, float]:
@@ -30,7 +38,8 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
     metres, up to ~14 across the arena; lidar: metres up to the range cap; velocity: m/s (the trot walks at
     ~0.3); gyro: rad/s; heading (cos, sin), upright and the bool collision bit are already in [-1, 1]. Keys
     outside the thesis's observation: accelerometer (m/s^2, gravity ~ 1 after scaling) and geodesic_distance
-    (metres along the grid; privileged, it needs the maze's map).
+    (metres along the grid; privileged, it needs the maze's map); route_hint (a unit vector in the robot's frame,
+    from the maze's map).
     """
     if not max_range > 0:
         raise ValueError(f"max_range must be > 0, got {max_range}")
@@ -45,6 +54,7 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
         "collision": 1.0,
         "accelerometer": 1 / 10.0,
         "geodesic_distance": 1 / 10.0,
+        "route_hint": 1.0,
     }
 
 
@@ -89,4 +99,5 @@ def pack_observation(values: Mapping[str, np.ndarray], keys: Sequence[str], scal
     return np.concatenate(parts, axis=-1, dtype=np.float32)
 
 
-__all__ = ["DEFAULT_OBSERVATION_KEYS", "observation_scales", "pack_observation", "resolve_scales"]
+__all__ = ["DEFAULT_OBSERVATION_KEYS", "OBSERVATION_MODES", "observation_scales", "pack_observation",
+           "resolve_scales"]

@@ -35,6 +35,18 @@ class LayoutError(ValueError):
 
 
 @dataclass(frozen=True)
+class RouteHintConfig:
+    """The "route_hint" observation: the direction to the point ``route_hint_lookahead`` metres down the geodesic
+    route to the goal (see :meth:`Layout.route_hint_points`)."""
+
+    route_hint_lookahead: float = 1.0
+
+    def __post_init__(self):
+        if not 0 <= self.route_hint_lookahead <= 10:
+            raise ValueError(f"route_hint_lookahead must be in [0, 10] metres, got {self.route_hint_lookahead}")
+
+
+@dataclass(frozen=True)
 class PedestrianRoute:
     """A closed loop of waypoint cells walked at a speed drawn (per seed) from ``speed``."""
 
@@ -243,6 +255,54 @@ class Layout:
                     dist[nr, nc] = dist[r, c] + 1
                     queue.append((nr, nc))
         return dist
+
+    def route_hint_points(self, lookahead: float = 1.0) -> np.ndarray:
+        """(rows, cols, 2) world point ``lookahead`` metres (k whole cells) down the geodesic route to the goal from
+        every cell: the mean centre of the cells k steps down every shortest route from it (so a corridor's cross
+        section averages to its centre line and ties do not zig-zag); the goal from cells within k of it and from
+        cells that do not reach it. Cached per lookahead: what a guide dog with the building's floor plan would aim
+        at next."""
+        cache = self.__dict__.setdefault("_route_hints", {})
+        if lookahead not in cache:
+            if not lookahead >= 0:
+                raise ValueError(f"route hint lookahead must be >= 0 metres, got {lookahead}")
+            k = int(round(lookahead / self.cell_size))
+            rows, cols = self.shape
+            padded = np.pad(self._distance, k, constant_values=np.inf)
+            here = self._distance
+
+            def dist(offset):
+                return padded[k + offset[0]: k + offset[0] + rows, k + offset[1]: k + offset[1] + cols]
+
+            reach = {(0, 0): np.isfinite(here)}  # offset -> cells from which that offset is j steps down a route
+            for j in range(1, k + 1):
+                nxt = {}
+                for (r0, c0), ok in reach.items():
+                    for dr, dc in _MOVES:
+                        o = (r0 + dr, c0 + dc)
+                        step = ok & (dist(o) == here - j)
+                        nxt[o] = nxt[o] | step if o in nxt else step
+                reach = nxt
+            total, count = np.zeros((rows, cols, 2)), np.zeros((rows, cols))
+            grid = np.stack(np.indices(self.shape), axis=-1)
+            for offset, ok in reach.items():
+                total += ok[..., None] * self.cell_to_world(grid + np.array(offset))
+                count += ok
+            points = np.where(count[..., None] > 0, total / np.maximum(count, 1)[..., None], self.goal_xy)
+            points.setflags(write=False)
+            cache[lookahead] = points
+        return cache[lookahead]
+
+    def route_hint(self, xy, heading, lookahead: float = 1.0) -> np.ndarray:
+        """Unit vector (..., 2), in the robot's frame (x ahead, y left), towards the route hint point of the cell
+        each position ``xy`` (..., 2) lies in; ``heading`` (...) in radians (see :meth:`route_hint_points`)."""
+        xy, heading = np.asarray(xy, dtype=float), np.asarray(heading, dtype=float)
+        cells = self.world_to_cell(xy)
+        delta = self.route_hint_points(lookahead)[cells[..., 0], cells[..., 1]] - xy
+        c, s = np.cos(heading), np.sin(heading)
+        local = np.stack([c * delta[..., 0] + s * delta[..., 1], -s * delta[..., 0] + c * delta[..., 1]], axis=-1)
+        norm = np.linalg.norm(local, axis=-1, keepdims=True)
+        return np.where(norm > 1e-9, local / np.maximum(norm, 1e-9), 0.0)
 
     def shortest_path(self, start: Cell | None = None, goal: Cell | None = None) -> list[Cell]:
         """A* (4-connected, Manhattan heuristic) from ``start`` to ``goal``: the list of cells, both ends included.

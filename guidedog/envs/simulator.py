@@ -150,6 +150,7 @@ class BatchedSimulator:
         self.layout_every = int(layout_every)
         self.gait, self.events_cfg = configs["gait"], configs["events"]
         self.lidar_cfg: LidarConfig = configs["lidar"]
+        self.hint_cfg = configs["hint"]
         self.reward_fn = configs["reward"]
         self.crowd = configs["crowd"]
         self.num_envs = int(num_envs)
@@ -450,6 +451,7 @@ class BatchedSimulator:
             "upright": upright[:, None],
             "velocity": sensor(robot.velocimeter),
             "goal_vector": egocentric(goal_xy - xy, heading),
+            "route_hint": self._route_hint(ids, xy, heading),
             "touch": np.concatenate([sensor(s) for s in robot.touch_sensors], axis=-1),
             "geodesic_distance": geodesic[:, None],
             **{k: events[k][:, None] for k in EVENT_KEYS},
@@ -476,6 +478,18 @@ class BatchedSimulator:
         for episode in set(episodes):
             members = np.array([e is episode for e in episodes])
             out[members] = episode.layout.geodesic_distance(xy[members])
+        return out
+
+    def _route_hint(self, ids: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """The direction (robot frame) down each sub-env's own route (one vectorised call per distinct goal)."""
+        lookahead = self.hint_cfg.route_hint_lookahead
+        episodes = [self.episode_layouts[i] for i in ids]
+        if all(e is episodes[0] for e in episodes):
+            return episodes[0].layout.route_hint(xy, heading, lookahead)
+        out = np.empty((len(ids), 2))
+        for episode in set(episodes):
+            members = np.array([e is episode for e in episodes])
+            out[members] = episode.layout.route_hint(xy[members], heading[members], lookahead)
         return out
 
     @property

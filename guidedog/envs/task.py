@@ -29,7 +29,7 @@ from guidedog.envs.events import (
     upright_from_quat,
 )
 from guidedog.envs.gait import GaitConfig, Macro
-from guidedog.envs.layout import Layout, resolve_layout
+from guidedog.envs.layout import Layout, RouteHintConfig, resolve_layout
 from guidedog.envs.lidar import LidarConfig, cast_lidar
 from guidedog.envs.pedestrians import BatchedRoutes, CrowdConfig
 from guidedog.envs.world import MazeSource, World, WorldIndex
@@ -63,6 +63,7 @@ class Navigate(composer.Task):
         lidar: LidarConfig | None = None,
         reward: ThesisReward | None = None,
         crowd: CrowdConfig | None = None,
+        hint: RouteHintConfig | None = None,
         camera: bool = False,
         camera_size: tuple[int, int] = (64, 64),
         body: str = "quadruped",
@@ -89,6 +90,7 @@ class Navigate(composer.Task):
         self._lidar_cfg = lidar or LidarConfig()
         self._reward_fn = reward or ThesisReward()
         self._crowd = crowd or CrowdConfig()
+        self._hint = hint or RouteHintConfig()
         self._steps_per_macro = self._body.steps_per_macro
         self.set_timesteps(control_timestep=self._gait.macro_duration, physics_timestep=self._body.timestep)
         self._index: WorldIndex | None = None
@@ -136,7 +138,8 @@ class Navigate(composer.Task):
         n = self._steps_per_macro
         self._obs_keys = {
             "lidar": (self._lidar_cfg.num_beams,), "gps": (2,), "heading": (2,), "gyro": (3,),
-            "accelerometer": (3,), "upright": (1,), "velocity": (3,), "goal_vector": (2,), "touch": (4,),
+            "accelerometer": (3,), "upright": (1,), "velocity": (3,), "goal_vector": (2,), "route_hint": (2,),
+            "touch": (4,),
             **{key: (1,) for key in EVENT_KEYS},
         }
         self._obs = {key: np.zeros(shape) for key, shape in self._obs_keys.items()}  # specs before a reset
@@ -292,6 +295,7 @@ class Navigate(composer.Task):
             "upright": upright.copy(),
             "velocity": sd[idx.sensor[robot.velocimeter.full_identifier]].copy(),
             "goal_vector": egocentric(np.asarray(self._layout.goal_xy)[None] - xy, heading)[0],
+            "route_hint": self._layout.route_hint(xy, heading, self._hint.route_hint_lookahead)[0],
             "touch": np.concatenate([sd[idx.sensor[s.full_identifier]] for s in robot.touch_sensors]),
             **{k: events[k].astype(float) for k in EVENT_KEYS},
         }
@@ -314,7 +318,7 @@ class Navigate(composer.Task):
 
 
 _OPTION_GROUPS = {"gait": GaitConfig, "events": EventConfig, "lidar": LidarConfig, "reward": ThesisReward,
-                  "crowd": CrowdConfig}
+                  "crowd": CrowdConfig, "hint": RouteHintConfig}
 # world option name -> (config class, field); the thesis reward's fields carry a prefix (thesis_collision, ...)
 _TASK_OPTIONS = {(WORLD_OPTION_PREFIX if cls is ThesisReward else "") + f.name: (cls, f.name)
                  for cls in _OPTION_GROUPS.values() for f in dataclasses.fields(cls)}

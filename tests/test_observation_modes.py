@@ -1,0 +1,67 @@
+"""Observation modes (issue 15): "gps", "map_free", "route_hint", and the route hint itself."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from torchrl.envs import TransformedEnv  # noqa: E402
+
+import guidedog.envs as ge  # noqa: E402
+from guidedog.algorithms import get_algorithm  # noqa: E402
+from guidedog.config import ConfigError  # noqa: E402
+from guidedog.envs import FlatObservation, Layout  # noqa: E402
+from guidedog.envs.flat import OBSERVATION_MODES  # noqa: E402
+
+# An L: east along the top corridor, then south down the right-hand one to G.
+ELL = Layout.from_text("""
+##########
+#S.......#
+#........#
+#######..#
+#######..#
+#######..#
+#######.G#
+##########
+""", shape=(8, 10), name="ell")
+
+
+def test_the_hint_points_down_the_route_and_round_the_corner():
+    east = ELL.route_hint(ELL.cell_to_world((1, 2)), 0.0)  # facing east in the top corridor
+    assert east[0] > 0.9 and abs(east[1]) < 0.45  # ahead, towards the corridor's centre line
+    south = ELL.route_hint(ELL.cell_to_world((4, 7)), 0.0)  # in the right-hand corridor, facing east
+    np.testing.assert_allclose(south, [0.0, -1.0], atol=0.45)  # the route runs south: to the robot's right
+    corner = ELL.route_hint(ELL.cell_to_world((1, 7)), 0.0)  # at the bend: the hint already turns south
+    assert corner[1] < -0.5
+    facing_west = ELL.route_hint(ELL.cell_to_world((1, 2)), np.pi)  # the robot's frame: the route is behind it
+    assert facing_west[0] < -0.9
+    np.testing.assert_allclose(np.linalg.norm(ELL.route_hint(ELL.centred([(1, 3), (5, 8)]), np.zeros(2)), axis=-1),
+                               1.0)
+    assert np.allclose(ELL.route_hint_points(1.0)[ELL.goal], ELL.goal_xy)  # from the goal: the goal
+
+
+def test_route_hint_agrees_between_the_batched_and_dm_control_worlds():
+    sim = ge.BatchedSimulator("dynamic", num_envs=1, seed=2, route_hint_lookahead=1.5)
+    env = ge.load("dynamic", seed=2, route_hint_lookahead=1.5)
+    obs, ts = sim.reset(), env.reset()
+    for action in (0, 0, 1, 0, 2, 0):
+        obs, ts = sim.step(np.array([action])), env.step(action)
+        np.testing.assert_array_equal(obs["route_hint"][0], ts.observation["route_hint"])
+    with pytest.raises(ValueError, match="route_hint_lookahead"):
+        ge.BatchedSimulator("simple", route_hint_lookahead=-1.0)
+
+
+@pytest.mark.parametrize("mode, size", [("gps", 50), ("map_free", 46), ("route_hint", 48)])
+def test_each_mode_packs_its_keys(mode, size):
+    env = TransformedEnv(ge.make_env("simple", num_envs=2, seed=0), FlatObservation(OBSERVATION_MODES[mode]))
+    td = env.reset()
+    assert td["observation"].shape == (2, size)
+    assert ("gps" in OBSERVATION_MODES[mode]) == (mode == "gps")
+    cfg = get_algorithm("ppo").default_config(observation_mode=mode)
+    assert cfg.observation_keys == OBSERVATION_MODES[mode]
+
+
+def test_mode_and_keys_that_disagree_are_a_one_line_error():
+    with pytest.raises(ConfigError, match="'observation_mode' .* and 'observation_keys' .* disagree"):
+        get_algorithm("ppo").default_config(observation_mode="map_free", observation_keys=("gps", "lidar"))
