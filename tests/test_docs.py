@@ -4,6 +4,7 @@ import csv
 import importlib.metadata
 import importlib.util
 import json
+import os
 import re
 import shlex
 import socket
@@ -60,15 +61,15 @@ def _tiny(line: str, tmp_path) -> list[str]:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
         args = [f"--port={port}" if a.startswith("--port=") else a for a in args]
-        args += ["--include-dashboard=false", "--disable-usage-stats"]
+        args += ["--include-dashboard=false"]
     return args
 
 
 def test_scale_md_commands_run_at_tiny_size(tmp_path):
     """Every bash line of docs/scale.md not marked '# needs a cluster' runs at a tiny size (pip's line is README's
-    test command, which installed the extra: checked, not rerun). The benchmark and the first study start their
-    own Ray; the recipe and the study with address=auto then join the one-node cluster of `ray start --head`; the
-    recipe checks the curriculum in every actor. The cluster YAML passes Ray's own checks (what `ray up` does
+    test command, which installed the extra: checked, not rerun), all on the one-node cluster of `ray start
+    --head` (the commands without an address join a Ray that runs here); the PPO recipe on 2 Ray actors checks
+    the curriculum in every actor. The cluster YAML passes Ray's own checks (what `ray up` does
     before it connects); the submitit example submits run_study with a valid study (a stand-in executor)."""
     if importlib.util.find_spec("ray") is None:
         pytest.skip("Ray is not installed (pip install -e .[ray])")
@@ -81,14 +82,17 @@ def test_scale_md_commands_run_at_tiny_size(tmp_path):
     assert pin == f'"ray[default]=={importlib.metadata.version("ray")}"'  # the extra pins what is installed
     local = [ln for ln in lines if ln not in cluster]
     assert local[0] == '.venv/bin/pip install -q -e ".[ray]"'
-    order = {"benchmarks/ray_throughput.py": 0, "recipes/compare.py": 1, "start": 2, "recipes/ppo_dynamic.py": 3,
-             "stop": 5}  # study_cluster's compare.py (address=auto) goes with the cluster, after 3
+    # one Ray for all (each command starting its own would cost seconds apiece; a study starting its own Ray is
+    # tests/test_ray.py's): `ray start --head` first, the commands join it, `ray stop` last
+    order = {"start": 0, "benchmarks/ray_throughput.py": 1, "recipes/compare.py": 2, "recipes/ppo_dynamic.py": 3,
+             "stop": 5}
     ran = []
-    for line in sorted(local[1:], key=lambda ln: order[ln.split()[1]] + 2.5 * ("address=auto" in ln)):
-        done = subprocess.run(_tiny(line, tmp_path), cwd=root, capture_output=True, text=True, timeout=300)
+    for line in sorted(local[1:], key=lambda ln: order[ln.split()[1]] + 2 * ("address=auto" in ln)):
+        done = subprocess.run(_tiny(line, tmp_path), cwd=root, capture_output=True, text=True, timeout=300,
+                              env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
         assert done.returncode == 0, f"{line}\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
         ran.append(line.split()[1] + (" address=auto" if "address=auto" in line else ""))
-    assert ran == ["benchmarks/ray_throughput.py", "recipes/compare.py", "start", "recipes/ppo_dynamic.py",
+    assert ran == ["start", "benchmarks/ray_throughput.py", "recipes/compare.py", "recipes/ppo_dynamic.py",
                    "recipes/compare.py address=auto", "stop"], ran
     for study in ("study_ray", "study_cluster"):
         assert (tmp_path / study / "report.md").exists() and (tmp_path / study / "q_simple_s0/summary.json").exists()

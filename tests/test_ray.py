@@ -41,6 +41,7 @@ TINY = ["num_envs=4", "time_limit=10", "eval_episodes=1", "media=false"]
 def local_ray():
     import ray
 
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if not ray.is_initialized():
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
     yield ray

@@ -1,7 +1,8 @@
 """Starting (or joining) Ray for ``collector=ray`` and the study's ``backend=ray``, imported only by them.
 
 Why not just ``ray.init(num_cpus=...)``: on a machine where ``ray start`` is already running (a one-node cluster,
-or a cluster node), Ray refuses ``num_cpus`` for a cluster it joins; a Ray started here joins that cluster.
+or a cluster node), Ray refuses ``num_cpus`` for a cluster it joins; a Ray started here joins that cluster. Ray's
+usage statistics (sent to Ray's servers by default) are off unless ``RAY_USAGE_STATS_ENABLED=1`` is set.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ def init_ray(feature: str, num_cpus: int | None = None, address: str = "") -> bo
     ray = require_ray(feature)
     if ray.is_initialized():
         return False
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage report to Ray's servers unless asked for
     address = address or os.environ.get("RAY_ADDRESS", "")
     if address:
         ray.init(address=address, **QUIET)
