@@ -29,7 +29,8 @@ class EvalConfig(Validated):
     checkpoint: str = option("last", "last (the final policy: what counts) | best (best periodic evaluation)",
                              choices=("last", "best"))
     episodes: int = option(100, "greedy episodes from the fixed start", minimum=1)
-    layout: str = option("", "built-in layout name or text-map file (default: the run's own)")
+    layout: str = option("", "built-in layout name or text-map file (default: the run's own), or a held-out set "
+                             "(heldout_static, heldout_dynamic): one episode on each of its mazes, episodes of them")
     seed: int = option(-1, "env seed (-1: the run's seed + 20000, streams training never used)")
     num_envs: int = option(25, "robots evaluated at once", minimum=1)
     body: str = option("", "the walker evaluated: quadruped | fast (default: the run's own)",
@@ -72,14 +73,19 @@ def cmd_train(argv: list[str]) -> None:
 
 
 def cmd_eval(argv: list[str]) -> None:
-    from guidedog.training.evaluation import evaluate_run
+    from guidedog.envs.mazes import HELDOUT_SETS
+    from guidedog.training.evaluation import evaluate_run, evaluate_set
 
     if argv and argv[0] in ("-h", "--help"):
         _parse(EvalConfig(), argv)
     run_dir, rest = _run_dir(argv, "eval")
     cfg = _parse(EvalConfig(), rest)
-    r = evaluate_run(run_dir, cfg.checkpoint, cfg.episodes, cfg.layout or None, None if cfg.seed < 0 else cfg.seed,
-                     cfg.num_envs, cfg.body or None)
+    if cfg.layout in HELDOUT_SETS:  # one episode on each of its mazes (episodes: how many mazes)
+        r = evaluate_set(run_dir, cfg.layout, cfg.checkpoint, cfg.episodes, None if cfg.seed < 0 else cfg.seed,
+                         cfg.body or None)
+    else:
+        r = evaluate_run(run_dir, cfg.checkpoint, cfg.episodes, cfg.layout or None,
+                         None if cfg.seed < 0 else cfg.seed, cfg.num_envs, cfg.body or None)
     rows = [("run", r["run_dir"]), ("algorithm", r["algorithm"]), ("trained on", r["trained_on"]),
             ("evaluated on", f"{r['layout']} ({r['body']})"),
             ("checkpoint", f"{r['checkpoint']} ({r['frames']} frames)"),

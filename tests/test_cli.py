@@ -82,3 +82,13 @@ def test_render_writes_a_video(q_run, tmp_path):
 
     frames = iio.imread(out, index=None)
     assert frames.shape[1:3] == (64, 64) and 2 <= len(frames) <= 13  # reset frame + at most 12 steps
+
+
+def test_eval_on_a_held_out_set_plays_one_episode_per_maze(q_run, capsys):
+    main(["eval", str(q_run), "layout=heldout_static", "episodes=2", "seed=7", "body=fast"])
+    printed = capsys.readouterr().out
+    assert "evaluated on            heldout_static (fast)" in printed
+    result = json.loads((q_run / "eval" / "heldout_static_fast_last_s7.json").read_text())
+    assert result["episodes"] == 2 and result["body"] == "fast"
+    assert [row["layout"] for row in result["mazes"]] == ["heldout_static_000", "heldout_static_001"]
+    assert all(row["start_distance"] > 0 for row in result["mazes"])  # each from its own start to its own goal

@@ -32,6 +32,11 @@ def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) 
     falls and timeouts per episode, mean return. ``frames_hook(td)``, if given, sees every step's tensordict
     (e.g. to render a GIF).
     """
+    return summarise(evaluate_episodes(env, policy, episodes, frames_hook), route_length)
+
+
+def evaluate_episodes(env, policy, episodes: int, frames_hook=None) -> list[dict]:
+    """The per-episode statistics of :func:`evaluate`'s greedy episodes, unaggregated."""
     n = env.batch_size[0]
     results: list[dict] = []
     started = np.zeros(n, dtype=np.int64) + 1  # episodes begun per sub-env
@@ -48,7 +53,7 @@ def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) 
                 if started[i] <= quota[i]:
                     results.append({k: float(stepped["next", "episode", k][i].item()) for k in EPISODE_KEYS})
                 started[i] += 1
-    return summarise(results, route_length)
+    return results
 
 
 def summarise(results: list[dict], route_length: float) -> dict:
@@ -134,6 +139,39 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
               "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
     tag = "" if run.cfg.body == "quadruped" else f"_{run.cfg.body}"
     out = Path(run_dir) / "eval" / f"{run.layout.name}{tag}_{checkpoint}_s{run.seed}.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
+    result["json"] = str(out)
+    return result
+
+
+def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes_count: int | None = None,
+                 seed: int | None = None, body: str | None = None) -> dict:
+    """One greedy episode on each maze of the held-out set ``name`` (``heldout_static``, ``heldout_dynamic``),
+    from its own start to its own goal: the generalisation measure (issue 15). Maze k runs with the env seed
+    ``seed + k`` (default: the run's seed + 20000 + k). Writes ``<run_dir>/eval/<name>[_fast]_<ckpt>_s<seed>.json``
+    with the summary and one row per maze."""
+    from guidedog.envs import mazes
+
+    layouts = mazes.heldout(name)[:mazes_count]
+    rows, results = [], []
+    first_seed = None
+    for k, maze in enumerate(layouts):
+        maze_seed = seed if first_seed is None else first_seed + k  # the first maze: the given or default seed
+        run = load_run(run_dir, checkpoint, maze, maze_seed, 1, body)
+        if first_seed is None:
+            first_seed, cfg, frames = run.seed, run.cfg, run.state["counters"]["frames"]
+        try:
+            episode = evaluate_episodes(run.env, run.parts.greedy, 1)[0]
+        finally:
+            run.env.close()
+        results.append(episode)
+        rows.append({"layout": maze.name, **episode})
+    result = {"run_dir": str(run_dir), "algorithm": cfg.algorithm, "trained_on": cfg.layout, "layout": name,
+              "body": cfg.body, "checkpoint": checkpoint, "frames": frames, "seed": first_seed,
+              **summarise(results, float("nan")), "mazes": rows}
+    tag = "" if cfg.body == "quadruped" else f"_{cfg.body}"
+    out = Path(run_dir) / "eval" / f"{name}{tag}_{checkpoint}_s{first_seed}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
     result["json"] = str(out)
