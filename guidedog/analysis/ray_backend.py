@@ -34,7 +34,6 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from guidedog.analysis.processes import _launch, _on_sigterm, _Terminated, prepare, record_failure
-from guidedog.collectors.ray_runtime import init_ray
 from guidedog.config import ConfigError
 from guidedog.errors import require_ray
 
@@ -87,6 +86,8 @@ def connect(cfg):
     here with ``workers * cpus_per_run`` CPUs (or joins ``RAY_ADDRESS``, or a ``ray start`` on this machine);
     else the cluster at ``address``. Returns ``(ray, started)``: ``started`` when this call initialised it (shut
     down at the end)."""
+    from guidedog.collectors.ray_runtime import init_ray  # here: a task's worker imports this module, not torch
+
     address = preflight(cfg)
     try:
         started = init_ray("backend=ray", num_cpus=cfg.workers * cfg.cpus_per_run, address=address)

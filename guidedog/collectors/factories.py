@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -167,7 +168,9 @@ def _make_ray_collector(create_env_fn, policy, frames_per_batch: int, total_fram
 
     # a Ray on this machine has enough logical CPUs that every actor is placed (the OS shares the cores)
     init_ray("collector=ray", num_cpus=max(os.cpu_count() or 1, len(env_fns)))
-    from torchrl.collectors.distributed import RayCollector  # imports ray: only here
+    with warnings.catch_warnings():  # its import announces deprecations inside TorchRL itself: noise to our users
+        warnings.filterwarnings("ignore", message=r"Creating \w*WeightUpdater", category=DeprecationWarning)
+        from torchrl.collectors.distributed import RayCollector  # imports ray: only here
 
     kwargs = dict(kwargs)
     collector_kwargs = {"auto_register_policy_transforms": False, **kwargs.pop("collector_kwargs", {})}

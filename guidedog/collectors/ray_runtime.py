@@ -8,6 +8,7 @@ usage statistics (sent to Ray's servers by default) are off unless ``RAY_USAGE_S
 from __future__ import annotations
 
 import os
+import warnings
 
 from guidedog.errors import require_ray
 
@@ -24,15 +25,17 @@ def init_ray(feature: str, num_cpus: int | None = None, address: str = "") -> bo
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage report to Ray's servers unless asked for
     address = address or os.environ.get("RAY_ADDRESS", "")
-    if address:
-        ray.init(address=address, **QUIET)
-        return True
-    try:
-        ray.init(num_cpus=num_cpus, **QUIET)
-    except ValueError as e:  # a Ray started by `ray start` runs here: join it as it is
-        if "existing cluster" not in str(e):
-            raise
-        ray.init(**QUIET)
+    with warnings.catch_warnings():  # Ray's tip about GPU env vars in a future version: noise on CPU runs
+        warnings.filterwarnings("ignore", message="Tip: In future versions of Ray", category=FutureWarning)
+        if address:
+            ray.init(address=address, **QUIET)
+            return True
+        try:
+            ray.init(num_cpus=num_cpus, **QUIET)
+        except ValueError as e:  # a Ray started by `ray start` runs here: join it as it is
+            if "existing cluster" not in str(e):
+                raise
+            ray.init(**QUIET)
     return True
 
 
