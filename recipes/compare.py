@@ -5,6 +5,7 @@ seed-level statistics and a report (report.md / report.html in the study folder)
     python recipes/compare.py algorithms=[q,dqn,ppo] layouts=[simple] seeds=3 total_frames=50000 workers=2
     python recipes/compare.py overrides=[num_envs=16,ppo.epochs=4] out=runs/study16
     python recipes/compare.py report_only=true out=runs/study
+    python recipes/compare.py backend=ray [address=auto|ray://HOST:PORT] [cpus_per_run=1] [max_retries=2]  # scale.md
 """
 
 import sys

@@ -209,6 +209,14 @@ runpy.run_path("recipes/compare.py", run_name="__main__")
     assert not (tmp_path / "s").exists()  # nothing written before the error
 
 
+def test_a_ray_task_worker_imports_no_torch():
+    """The module a Ray worker imports to run a study task only launches the run's process: no torch (seconds of
+    import and memory per worker)."""
+    done = _python("import sys, guidedog.analysis.ray_backend\nassert 'torch' not in sys.modules, 'torch'\n"
+                   "assert 'ray' not in sys.modules, 'ray'\n")
+    assert done.returncode == 0, done.stderr
+
+
 def test_a_local_ray_py_shadowing_the_package_is_named(tmp_path):
     (tmp_path / "ray.py").write_text("x = 1\n")
     done = _python("from guidedog.errors import one_line_errors, require_ray\n"
