@@ -65,3 +65,19 @@ def test_each_mode_packs_its_keys(mode, size):
 def test_mode_and_keys_that_disagree_are_a_one_line_error():
     with pytest.raises(ConfigError, match="'observation_mode' .* and 'observation_keys' .* disagree"):
         get_algorithm("ppo").default_config(observation_mode="map_free", observation_keys=("gps", "lidar"))
+
+
+def test_train_mazes_gives_each_sub_env_a_generated_training_maze():
+    from guidedog.envs import mazes
+    from guidedog.training.envs import training_mazes, world_options
+
+    cfg = get_algorithm("ppo").default_config(train_mazes=5, maze_pedestrians=1, body="fast", seed=3)
+    options = world_options(cfg, curriculum=False, training=True)
+    assert [m.name for m in options["layouts"]] == [m.name for m in training_mazes(3, 5, 1)]
+    held_out = {m.to_text() for name in mazes.HELDOUT_SETS for m in mazes.heldout(name)}
+    assert not held_out & {m.to_text() for m in options["layouts"]}
+    assert all(len(m.pedestrians) == 1 for m in options["layouts"])
+    assert "layouts" not in world_options(cfg, curriculum=False, training=False)  # evaluations stay on layout
+    env = ge.make_env(num_envs=4, seed=0, **options)
+    env.reset()
+    assert len({e.maze.name for e in env.sim.episode_layouts}) > 1

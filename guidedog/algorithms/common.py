@@ -47,6 +47,12 @@ class NavigationConfig(RunConfig):
     pedestrian_avoidance: str = option("stop", "how pedestrians give way to the dog: stop (the thesis's dynamic "
                                                "world) | sidestep (step aside in a corridor)",
                                        choices=AVOIDANCE_MODES)
+    train_mazes: int = option(0, "train on this many generated mazes (the training stream of guidedog.envs.mazes "
+                                 "from seed, never a held-out one), a different one per sub-env, a new one every "
+                                 "layout_every episodes; 0: train on layout. Evaluations stay on layout", minimum=0)
+    maze_pedestrians: int = option(0, "train_mazes: pedestrian loops per generated maze", minimum=0, maximum=8)
+    layout_every: int = option(1, "train_mazes: episodes a sub-env plays on a maze before drawing the next",
+                               minimum=1)
     body: str = option("quadruped", "the walker: quadruped (the physics robot; what results count on) | fast (a box "
                                     "moved per macro as the quadruped's macros move it, ~50x the experience per "
                                     "second; evaluate on the quadruped with guidedog eval RUN body=quadruped)",

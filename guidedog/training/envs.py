@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import functools
+import itertools
+
 from torchrl.envs import Compose, TransformedEnv
 
 from guidedog.algorithms.common import curriculum_probability
-from guidedog.envs import Layout, make_env
+from guidedog.envs import Layout, make_env, mazes
 
 EVAL_SEED_OFFSET = 10_000  # evaluation pedestrians never share streams with training envs
 CURRICULUM_CELLS = {"route": "route", "free": "band"}  # "band" with the default band: every reachable free cell
@@ -15,7 +18,8 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     """``make_env`` options of a run's env: curriculum starts (training only, at the schedule's frame-0
     probability, on the cells ``curriculum_cells`` names), ``train_time_limit`` for training episodes
     (evaluation episodes always get the full ``time_limit``), random goals (``goal=random``, training only:
-    evaluation keeps the layout's goal), how pedestrians give way and which body walks."""
+    evaluation keeps the layout's goal), how pedestrians give way, which body walks and, with ``train_mazes``,
+    the generated mazes training walks (a different one per sub-env)."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
     reset = {}
@@ -24,8 +28,18 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     if training and cfg.goal == "random":
         reset.update(goal="random", min_goal_distance=cfg.min_goal_distance)
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
-    return {"time_limit": time_limit, "reset": reset or None, "pedestrian_avoidance": cfg.pedestrian_avoidance,
-            "body": cfg.body}
+    options = {"time_limit": time_limit, "reset": reset or None, "pedestrian_avoidance": cfg.pedestrian_avoidance,
+               "body": cfg.body}
+    if training and cfg.train_mazes:
+        options.update(layouts=list(training_mazes(cfg.seed, cfg.train_mazes, cfg.maze_pedestrians)),
+                       layout_every=cfg.layout_every)
+    return options
+
+
+@functools.lru_cache(maxsize=4)
+def training_mazes(seed: int, count: int, pedestrians: int) -> tuple:
+    """The first ``count`` mazes of training stream ``seed`` (a list, so a resumed run restores them exactly)."""
+    return tuple(itertools.islice(mazes.stream(seed=seed, pedestrians=pedestrians), count))
 
 
 def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,

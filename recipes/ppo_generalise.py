@@ -1,0 +1,28 @@
+"""PPO that walks mazes it never saw (issue 15): trained on generated mazes with random goals and pedestrians that
+step aside, on the fast body, reading the route hint; scored on the held-out sets on the quadruped.
+
+    python recipes/ppo_generalise.py [key=value ...]             # --help lists every key
+    guidedog eval runs/ppo_mazes1000_s0_fast layout=heldout_dynamic episodes=100 body=quadruped
+
+The same PPO as recipes/ppo_dynamic.py (the library's build), with other defaults: each of the 256 sub-envs walks
+its own maze of 1000 from the training stream (never a held-out one), a new maze every episode, a random goal
+6 m or more from its start, two pedestrian loops a maze. Periodic evaluations are zero-shot, on the built-in
+`dynamic` map. The fast body's batches want larger PPO batches (benchmarks/train_throughput.py --body fast).
+"""
+
+import sys
+
+from guidedog.algorithms.ppo import PPOConfig
+from guidedog.errors import one_line_errors
+from guidedog.training import config_from_cli, train
+
+DEFAULTS = dict(
+    algorithm="ppo", layout="dynamic", body="fast", observation_mode="route_hint",
+    train_mazes=1000, maze_pedestrians=2, pedestrian_avoidance="sidestep", goal="random", num_envs=256,
+    frames_per_batch=8192, minibatch_size=2048, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
+)
+
+if __name__ == "__main__":
+    cfg = config_from_cli(PPOConfig(**DEFAULTS), sys.argv[1:])  # resume= reads the saved config
+    with one_line_errors():
+        train("ppo", cfg)
