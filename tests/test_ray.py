@@ -87,7 +87,7 @@ def test_study_on_ray_equals_local_and_a_killed_worker_resumes_from_its_checkpoi
     and the frames lost are counted."""
     import ray
 
-    assert not ray.is_initialized()
+    ray.shutdown()  # the study starts its own (a no-op unless a test before this one connected)
     grid = dict(algorithms=["q", "dqn"], layouts=["simple"], seeds=2, total_frames=0, workers=2, formats=["png"],
                 bootstrap=100, overrides=[*TINY, "q.num_envs=8", "q.replay_size=0", "q.total_frames=640",
                                           "q.eval_every=160", "dqn.total_frames=64"])
