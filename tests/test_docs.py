@@ -4,8 +4,8 @@ import csv
 import importlib.metadata
 import importlib.util
 import json
-import os
 import re
+import runpy
 import shlex
 import socket
 import subprocess
@@ -14,6 +14,7 @@ import types
 from pathlib import Path
 
 import pytest
+import torch
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -65,11 +66,12 @@ def _tiny(line: str, tmp_path) -> list[str]:
     return args
 
 
-def test_scale_md_commands_run_at_tiny_size(tmp_path):
+def test_scale_md_commands_run_at_tiny_size(tmp_path, monkeypatch):
     """Every bash line of docs/scale.md not marked '# needs a cluster' runs at a tiny size (pip's line is README's
     test command, which installed the extra: checked, not rerun), all on the one-node cluster of `ray start
-    --head` (the commands without an address join a Ray that runs here); the PPO recipe on 2 Ray actors checks
-    the curriculum in every actor. The cluster YAML passes Ray's own checks (what `ray up` does
+    --head` (the commands without an address join a Ray that runs here); the scripts run in this process as
+    `python script args` would (runpy), each connecting afresh; the PPO recipe on 2 Ray actors checks the
+    curriculum in every actor. The cluster YAML passes Ray's own checks (what `ray up` does
     before it connects); the submitit example submits run_study with a valid study (a stand-in executor)."""
     if importlib.util.find_spec("ray") is None:
         pytest.skip("Ray is not installed (pip install -e .[ray])")
@@ -86,12 +88,31 @@ def test_scale_md_commands_run_at_tiny_size(tmp_path):
     # tests/test_ray.py's): `ray start --head` first, the commands join it, `ray stop` last
     order = {"start": 0, "benchmarks/ray_throughput.py": 1, "recipes/compare.py": 2, "recipes/ppo_dynamic.py": 3,
              "stop": 5}
+    import ray
+
+    monkeypatch.chdir(root)
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    threads = torch.get_num_threads()
     ran = []
-    for line in sorted(local[1:], key=lambda ln: order[ln.split()[1]] + 2 * ("address=auto" in ln)):
-        done = subprocess.run(_tiny(line, tmp_path), cwd=root, capture_output=True, text=True, timeout=300,
-                              env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
-        assert done.returncode == 0, f"{line}\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
-        ran.append(line.split()[1] + (" address=auto" if "address=auto" in line else ""))
+    try:
+        for line in sorted(local[1:], key=lambda ln: order[ln.split()[1]] + 2 * ("address=auto" in ln)):
+            args = _tiny(line, tmp_path)
+            if args[0] == sys.executable:  # a script: in this process (as `python script args`), not connected yet
+                ray.shutdown()
+                monkeypatch.setattr(sys, "argv", args[1:])
+                try:
+                    runpy.run_path(args[1], run_name="__main__")
+                except SystemExit as e:
+                    assert e.code in (0, None), f"{line}: {e}"
+            else:
+                done = subprocess.run(args, capture_output=True, text=True, timeout=120)
+                assert done.returncode == 0, f"{line}\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
+            ran.append(line.split()[1] + (" address=auto" if "address=auto" in line else ""))
+    finally:
+        ray.shutdown()
+        torch.set_num_threads(threads)
+        if ran and ran[-1] != "stop":
+            subprocess.run([str(Path(sys.executable).parent / "ray"), "stop"], capture_output=True, timeout=120)
     assert ran == ["start", "benchmarks/ray_throughput.py", "recipes/compare.py", "recipes/ppo_dynamic.py",
                    "recipes/compare.py address=auto", "stop"], ran
     for study in ("study_ray", "study_cluster"):
