@@ -6,9 +6,9 @@
 Resumable: a seed whose run finished (``summary.json``) is kept, one with a checkpoint is resumed, one without is
 started again; evaluations already written are read back. Each run's final policy (``last.pt``) is evaluated with
 ``guidedog eval``'s functions: one episode on each of the first ``--mazes`` mazes of ``heldout_dynamic`` and
-``heldout_static``, on each of ``--bodies``, and 100 episodes of the built-in ``simple`` and ``dynamic`` maps from
-their fixed starts (zero-shot; ``--episodes``). Reference rows on the held-out sets: the scripted A* follower (what following the
-route hint perfectly earns) and a uniformly random policy. Prints, per row: success, collision-free success,
+``heldout_static``, on each of ``--bodies``, and 100 episodes (``--episodes``) of the built-in ``simple`` and
+``dynamic`` maps from their fixed starts (zero-shot). Reference rows on the held-out sets: the scripted A* follower
+(what following the route hint perfectly earns) and a uniformly random policy. Prints, per row: success, collision-free success,
 SPL, collisions per episode, falls and median steps, as the mean over seeds with a bootstrap 95% CI; writes the
 table to ``<out>/generalisation.md``.
 """
