@@ -8,9 +8,9 @@ started again; evaluations already written are read back. Each run's final polic
 ``guidedog eval``'s functions: one episode on each of the first ``--mazes`` mazes of ``heldout_dynamic`` and
 ``heldout_static``, on each of ``--bodies``, and 100 episodes (``--episodes``) of the built-in ``simple`` and
 ``dynamic`` maps from their fixed starts (zero-shot). Reference rows on the held-out sets: the scripted A* follower
-(what following the route hint perfectly earns) and a uniformly random policy. Prints, per row: success, collision-free success,
-SPL, collisions per episode, falls and median steps, as the mean over seeds with a bootstrap 95% CI; writes the
-table to ``<out>/generalisation.md``.
+(what following the route hint perfectly earns) and a uniformly random policy. Prints, per row: success,
+collision-free success, SPL, collisions per episode, falls and median steps, as the mean over seeds with a
+bootstrap 95% CI; writes the table to ``<out>/generalisation.md``.
 """
 
 from __future__ import annotations

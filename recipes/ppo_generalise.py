@@ -8,7 +8,8 @@ The same PPO as recipes/ppo_dynamic.py (the library's build), with other default
 its own maze of 1000 from the training stream (never a held-out one), a new maze every episode, a random goal
 3 m or more from its start (the held-out sets' are 6 m or more), two pedestrian loops a maze. A collision costs
 0.2, not 1: with -1 the first attempt learnt to stand still (greedy: WAIT in 600 of 600 macros at 500k frames).
-Periodic evaluations are zero-shot, on the built-in `dynamic` map. The fast body's batches want larger PPO batches (benchmarks/train_throughput.py --body fast).
+Periodic evaluations are zero-shot, on the built-in `dynamic` map. The fast body's batches want larger PPO
+batches (benchmarks/train_throughput.py --body fast).
 """
 
 import sys
