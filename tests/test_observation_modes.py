@@ -1,6 +1,7 @@
 """Observation modes (issue 15): "gps", "map_free", "route_hint", and the route hint itself."""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -15,6 +16,7 @@ from guidedog.envs import FlatObservation, Layout  # noqa: E402
 from guidedog.envs.flat import OBSERVATION_MODES  # noqa: E402
 
 # An L: east along the top corridor, then south down the right-hand one to G.
+RECIPE = str(Path(__file__).resolve().parents[1] / "recipes" / "ppo_generalise.py")
 ELL = Layout.from_text("""
 ##########
 #S.......#
@@ -81,3 +83,20 @@ def test_train_mazes_gives_each_sub_env_a_generated_training_maze():
     env = ge.make_env(num_envs=4, seed=0, **options)
     env.reset()
     assert len({e.maze.name for e in env.sim.episode_layouts}) > 1
+
+
+def test_the_generalisation_recipe_trains_and_resumes_at_tiny_size(tmp_path, monkeypatch):
+    import json
+    import runpy
+    import sys
+
+    run_dir = tmp_path / "gen"
+    tiny = ["train_mazes=3", "maze_pedestrians=1", "num_envs=4", "frames_per_batch=256", "minibatch_size=64",
+            "eval_every=0", "eval_episodes=1", "time_limit=20", "media=false", "progress=false"]
+    monkeypatch.setattr(sys, "argv", ["ppo_generalise.py", *tiny, "total_frames=256", f"run_dir={run_dir}"])
+    runpy.run_path(RECIPE, run_name="__main__")
+    monkeypatch.setattr(sys, "argv", ["ppo_generalise.py", f"resume={run_dir}", "total_frames=512"])
+    runpy.run_path(RECIPE, run_name="__main__")
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["body"] == "fast" and cfg["observation_mode"] == "route_hint" and cfg["train_mazes"] == 3
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 512
