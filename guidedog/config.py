@@ -80,6 +80,9 @@ class RunConfig(Validated):
     logger: str = option("csv", "csv | tensorboard | wandb (wandb runs offline without an account)",
                          choices=LOGGER_KINDS)
     run_dir: str = option("", "run folder; default runs/<algorithm>_<layout>_s<seed>")
+    init_from: str = option("", "a run folder (its checkpoints/last.pt) or checkpoint file whose weights start this "
+                                "new run, e.g. to fine-tune on the quadruped what the fast body learnt (the "
+                                "optimizer, counters and schedules start fresh)")
     resume: str = option("", "a run folder to continue: its saved config is used; only "
                              f"{', '.join(BUDGET_KEYS)} may change")
     eval_every: int = option(50_000, "frames between greedy evaluations from the fixed start (0: only at the end)",

@@ -112,6 +112,8 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
     if parts.frames_per_batch % cfg.num_envs:
         raise ConfigError(f"frames_per_batch ({parts.frames_per_batch}) must be a multiple of num_envs "
                           f"({cfg.num_envs})")
+    if cfg.init_from and not cfg.resume:  # a resumed run restores its own checkpoint instead
+        load_checkpoint(cfg.init_from, modules=parts.modules, expect={"algorithm": cfg.algorithm})
     eval_env = world(min(cfg.eval_episodes, 16), cfg.seed + EVAL_SEED_OFFSET, False)
     policy, hooks = parts.policy, []
     if uses_curriculum(cfg):
