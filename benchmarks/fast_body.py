@@ -34,6 +34,7 @@ import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
 from guidedog.envs import Layout, Macro  # noqa: E402
+from guidedog.envs.events import egocentric  # noqa: E402
 
 OPEN_SIZE = 60  # cells of 0.5 m: a 30 m square, the robots start at its centre, 15 m from any wall
 RESULTS: list[bool] = []
@@ -47,6 +48,16 @@ def open_floor() -> Layout:
     return Layout.from_text("\n".join(rows), shape=(OPEN_SIZE, OPEN_SIZE), name="open_floor")
 
 
+def yaw_of(obs: dict) -> np.ndarray:
+    return np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+
+
+def move_between(before: dict, after: dict) -> np.ndarray:
+    """(N, 3) forward, lateral and yaw change from observation ``before`` to ``after``, in ``before``'s frame."""
+    shift = egocentric(after["gps"] - before["gps"], yaw_of(before))
+    return np.column_stack([shift, np.angle(np.exp(1j * (yaw_of(after) - yaw_of(before))))])
+
+
 def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
     """Play ``actions`` (sims, macros) from the open floor's start; returns (sims, macros, 3) forward, lateral,
     yaw change of each macro in its start frame."""
@@ -55,15 +66,10 @@ def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
     obs = sim.reset()
     moves = np.zeros((sims, macros, 3))
     for k in range(macros):
-        xy0, yaw0 = obs["gps"], np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
-        obs = sim.step(actions[:, k])
+        before, obs = obs, sim.step(actions[:, k])
         if obs["collision"].any() or obs["fell"].any():
             raise RuntimeError(f"{body}: a robot collided or fell on the open floor at macro {k}")
-        d = obs["gps"] - xy0
-        c, s = np.cos(yaw0), np.sin(yaw0)
-        yaw1 = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
-        moves[:, k] = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
-                                np.angle(np.exp(1j * (yaw1 - yaw0)))], axis=-1)
+        moves[:, k] = move_between(before, obs)
     return moves
 
 
@@ -80,13 +86,8 @@ def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray
         previous, touching = np.full(sims, int(Macro.WAIT)), np.zeros(sims, dtype=bool)
         for _ in range(macros):
             actions = rng.choice(len(Macro), size=sims, p=[0.55, 0.2, 0.2, 0.05])
-            xy0, yaw0 = obs["gps"], np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
-            obs = sim.step(actions)
-            d = obs["gps"] - xy0
-            c, s = np.cos(yaw0), np.sin(yaw0)
-            yaw1 = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
-            rows.append(np.column_stack([previous, actions, touching, c * d[:, 0] + s * d[:, 1],
-                                         -s * d[:, 0] + c * d[:, 1], np.angle(np.exp(1j * (yaw1 - yaw0)))]))
+            before, obs = obs, sim.step(actions)
+            rows.append(np.column_stack([previous, actions, touching, move_between(before, obs)]))
             previous, touching = actions, obs["collision"][:, 0].copy()
     return np.concatenate(rows)
 
@@ -144,7 +145,7 @@ def follower_steps(body: str, layout: str, episodes: int, **options) -> tuple[fl
     collisions = np.zeros(episodes)
     reached = np.zeros(episodes, dtype=bool)
     for t in range(sim.events_cfg.time_limit):
-        heading = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
+        heading = yaw_of(obs)
         obs = sim.step(follower(obs["gps"], heading))
         collisions += obs["collision"][:, 0] & ~done
         new = (obs["terminated"][:, 0] | obs["truncated"][:, 0]) & ~done

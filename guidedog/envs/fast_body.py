@@ -26,7 +26,7 @@ import numpy as np
 from dm_control import composer, mjcf
 
 from guidedog.envs.gait import Macro
-from guidedog.envs.robot import LEGS, ROBOT_GEOM_GROUP
+from guidedog.envs.robot import LEGS, ROBOT_GEOM_GROUP, WalkerSensors
 
 HALF_EXTENT = 0.15  # metres: the standing quadruped's toe edges from its centre, along x and along y
 TORSO_HEIGHT = 0.15  # metres: the standing quadruped's torso centre above the floor (the LiDAR's origin)
@@ -124,7 +124,7 @@ class FastMotion:
         return mean + std * normals if self.noise else mean
 
 
-class FastBody(composer.Entity):
+class FastBody(WalkerSensors, composer.Entity):
     """A footprint-sized box on planar joints (slide x, slide y, hinge z) with velocity actuators, and the
     quadruped's sensors under the same names (IMU site "torso", accelerometer, gyro, velocimeter, framequat,
     four touch sensors). Attach it with ``arena.attach`` (no free joint): its joints place it in the world."""
@@ -148,8 +148,7 @@ class FastBody(composer.Entity):
         torso.add("geom", name="nose", type="sphere", size=(0.03,), pos=(HALF_EXTENT, 0, 0.02), mass=0,
                   rgba=(0.2, 0.2, 0.2, 1), contype=0, conaffinity=0)
         torso.add("site", name="torso", size=(0.01,), group=5)
-        self._camera = torso.add("camera", name="egocentric", pos=(HALF_EXTENT, 0, 0.03), xyaxes=(0, -1, 0, 0, 0, 1),
-                                 fovy=90)
+        torso.add("camera", name="egocentric", pos=(HALF_EXTENT, 0, 0.03), xyaxes=(0, -1, 0, 0, 0, 1), fovy=90)
         inertia_xy, inertia_yaw = MASS, MASS * (2 * (2 * HALF_EXTENT) ** 2) / 12
         self._actuators = [
             root.actuator.add("velocity", name=f"v_{j.name[5:]}", joint=j, kv=RESPONSE * inertia, ctrlrange=(-5, 5),
@@ -165,11 +164,8 @@ class FastBody(composer.Entity):
         s.add("gyro", name="gyro", site="torso")
         s.add("velocimeter", name="velocimeter", site="torso")
         s.add("framequat", name="orientation", objtype="site", objname="torso")
-        self._touch = [s.add("touch", name=f"touch_{leg}", site=site) for leg, site in zip(LEGS, self._toe_sites)]
-
-    @property
-    def mjcf_model(self) -> mjcf.RootElement:
-        return self._mjcf_root
+        for leg, site in zip(LEGS, self._toe_sites):
+            s.add("touch", name=f"touch_{leg}", site=site)
 
     @property
     def root_body(self):
@@ -192,34 +188,6 @@ class FastBody(composer.Entity):
     @property
     def foot_geoms(self) -> list:
         return []
-
-    @property
-    def imu_site(self):
-        return self._mjcf_root.find("site", "torso")
-
-    @property
-    def egocentric_camera(self):
-        return self._camera
-
-    @property
-    def accelerometer(self):
-        return self._mjcf_root.find("sensor", "accelerometer")
-
-    @property
-    def gyro(self):
-        return self._mjcf_root.find("sensor", "gyro")
-
-    @property
-    def velocimeter(self):
-        return self._mjcf_root.find("sensor", "velocimeter")
-
-    @property
-    def orientation_sensor(self):
-        return self._mjcf_root.find("sensor", "orientation")
-
-    @property
-    def touch_sensors(self) -> list:
-        return list(self._touch)
 
     @property
     def standing_height(self) -> float:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from guidedog.envs.events import egocentric
+
 WALL, FREE, START, GOAL = "#", ".", "S", "G"
 _CELL_CHARS = {WALL, FREE, START, GOAL}
 _MAPS_DIR = Path(__file__).parent / "maps"
@@ -298,9 +300,7 @@ class Layout:
         each position ``xy`` (..., 2) lies in; ``heading`` (...) in radians (see :meth:`route_hint_points`)."""
         xy, heading = np.asarray(xy, dtype=float), np.asarray(heading, dtype=float)
         cells = self.world_to_cell(xy)
-        delta = self.route_hint_points(lookahead)[cells[..., 0], cells[..., 1]] - xy
-        c, s = np.cos(heading), np.sin(heading)
-        local = np.stack([c * delta[..., 0] + s * delta[..., 1], -s * delta[..., 0] + c * delta[..., 1]], axis=-1)
+        local = egocentric(self.route_hint_points(lookahead)[cells[..., 0], cells[..., 1]] - xy, heading)
         norm = np.linalg.norm(local, axis=-1, keepdims=True)
         return np.where(norm > 1e-9, local / np.maximum(norm, 1e-9), 0.0)
 

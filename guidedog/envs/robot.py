@@ -175,7 +175,47 @@ def quadruped_mjcf(scale: float = 0.25, armature_factor: float = DEFAULT_ARMATUR
     return root
 
 
-class Quadruped(composer.Entity):
+class WalkerSensors:
+    """What the world reads of a walker, found by name in its MJCF model (``self._mjcf_root``): the IMU site
+    "torso" with its accelerometer, gyro, velocimeter and framequat "orientation", the touch sensors
+    ``touch_<leg>`` and the camera "egocentric". Every walker names them so, so one world reads any walker."""
+
+    @property
+    def mjcf_model(self) -> mjcf.RootElement:
+        return self._mjcf_root
+
+    @property
+    def imu_site(self):
+        return self._mjcf_root.find("site", "torso")
+
+    @property
+    def egocentric_camera(self):
+        return self._mjcf_root.find("camera", "egocentric")
+
+    @property
+    def accelerometer(self):
+        return self._mjcf_root.find("sensor", "accelerometer")
+
+    @property
+    def gyro(self):
+        return self._mjcf_root.find("sensor", "gyro")
+
+    @property
+    def velocimeter(self):
+        return self._mjcf_root.find("sensor", "velocimeter")
+
+    @property
+    def orientation_sensor(self):
+        """framequat of the IMU site (world frame)."""
+        return self._mjcf_root.find("sensor", "orientation")
+
+    @property
+    def touch_sensors(self) -> list:
+        """One per leg, in ``LEGS`` order."""
+        return [self._mjcf_root.find("sensor", f"touch_{leg}") for leg in LEGS]
+
+
+class Quadruped(WalkerSensors, composer.Entity):
     """The scaled quadruped as a composer entity; attach it with ``arena.add_free_entity``.
 
     ``foot_geoms`` are the 4 toe spheres: measured over 300 random macros, they are the only robot geoms
@@ -196,11 +236,6 @@ class Quadruped(composer.Entity):
         ]
         self._toe_geoms = [find("geom", f"toe_{leg}") for leg in LEGS]
         self._toe_sites = [find("site", f"toe_{leg}") for leg in LEGS]
-        self._touch_sensors = [find("sensor", f"touch_{leg}") for leg in LEGS]
-
-    @property
-    def mjcf_model(self) -> mjcf.RootElement:
-        return self._mjcf_root
 
     @property
     def scale(self) -> float:
@@ -238,35 +273,6 @@ class Quadruped(composer.Entity):
     def body_geoms(self) -> list:
         """All robot geoms (all in geom group 2)."""
         return list(self._mjcf_root.find_all("geom"))
-
-    @property
-    def imu_site(self):
-        return self._mjcf_root.find("site", "torso")
-
-    @property
-    def egocentric_camera(self):
-        return self._mjcf_root.find("camera", "egocentric")
-
-    @property
-    def accelerometer(self):
-        return self._mjcf_root.find("sensor", "accelerometer")
-
-    @property
-    def gyro(self):
-        return self._mjcf_root.find("sensor", "gyro")
-
-    @property
-    def velocimeter(self):
-        return self._mjcf_root.find("sensor", "velocimeter")
-
-    @property
-    def orientation_sensor(self):
-        """framequat of the IMU site (world frame)."""
-        return self._mjcf_root.find("sensor", "orientation")
-
-    @property
-    def touch_sensors(self) -> list:
-        return list(self._touch_sensors)
 
     @property
     def standing_height(self) -> float:

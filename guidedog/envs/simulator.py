@@ -469,28 +469,28 @@ class BatchedSimulator:
         for k, v in values.items():
             self._obs[k][ids] = v
 
-    def _geodesic(self, ids: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """Metres to each sub-env's own goal along the grid (one vectorised call per distinct goal)."""
+    def _per_goal(self, ids: np.ndarray, method: str, *arrays, **kwargs) -> np.ndarray:
+        """``Layout.<method>(*arrays, **kwargs)`` of each sub-env's own episode layout, for the rows ``arrays``
+        hold of ``ids``: one vectorised call per distinct maze and goal."""
         episodes = [self.episode_layouts[i] for i in ids]
         if all(e is episodes[0] for e in episodes):
-            return episodes[0].layout.geodesic_distance(xy)
-        out = np.empty(len(ids))
+            return getattr(episodes[0].layout, method)(*arrays, **kwargs)
+        out = None
         for episode in set(episodes):
             members = np.array([e is episode for e in episodes])
-            out[members] = episode.layout.geodesic_distance(xy[members])
+            value = getattr(episode.layout, method)(*(a[members] for a in arrays), **kwargs)
+            if out is None:
+                out = np.empty((len(ids), *value.shape[1:]), dtype=value.dtype)
+            out[members] = value
         return out
 
+    def _geodesic(self, ids: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """Metres to each sub-env's own goal along the grid."""
+        return self._per_goal(ids, "geodesic_distance", xy)
+
     def _route_hint(self, ids: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """The direction (robot frame) down each sub-env's own route (one vectorised call per distinct goal)."""
-        lookahead = self.hint_cfg.route_hint_lookahead
-        episodes = [self.episode_layouts[i] for i in ids]
-        if all(e is episodes[0] for e in episodes):
-            return episodes[0].layout.route_hint(xy, heading, lookahead)
-        out = np.empty((len(ids), 2))
-        for episode in set(episodes):
-            members = np.array([e is episode for e in episodes])
-            out[members] = episode.layout.route_hint(xy[members], heading[members], lookahead)
-        return out
+        """The direction (robot frame) down each sub-env's own route."""
+        return self._per_goal(ids, "route_hint", xy, heading, lookahead=self.hint_cfg.route_hint_lookahead)
 
     @property
     def start_geodesic(self) -> float:
