@@ -117,26 +117,56 @@ def bench_gym(layout: str, seconds: float) -> float:
     return calls / elapsed
 
 
-def bench_mazes(num_envs: int, seconds: float) -> None:
-    """One fixed generated maze (merged wall boxes) against the per-cell wall pool with that maze, and a stream
-    with a new maze every episode (100-macro episodes, so resets happen), in one run: static mazes, then mazes
-    with 2 pedestrians (the pool then also holds 2 pedestrian bodies, routes per sub-env)."""
+def bench_mazes(num_envs: int, seconds: float, rounds: int = 3) -> None:
+    """One fixed generated maze (merged wall boxes) against the wall pool with that maze, and a stream with a new
+    maze every episode (100-macro episodes, so resets happen), in one run: static mazes, then mazes with 2
+    pedestrians (the pool then also holds 2 pedestrian bodies, routes per sub-env). The three alternate for
+    ``rounds`` rounds (the mean of each), so a slow spell of this noisy VM does not fall on one of them. Then
+    what switching one sub-env to a new maze costs: the world's fields (walls placed and their bounding volumes
+    refitted, pedestrians), the maze's route, distance map and route-hint points, and generating it."""
     from guidedog.envs import mazes
+    from guidedog.envs.simulator import BatchedSimulator
+    from guidedog.envs.world import switch_pool
 
     def world(**kw):
         env = TransformedEnv(make_env(num_envs=num_envs, seed=0, time_limit=100, **kw), FlatObservation())
         env.reset()
         return env
 
-    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes (macro-steps/s; target: a stream >= 90% of one fixed "
-          "maze)")
+    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes (macro-steps/s, mean of {rounds} alternating rounds; "
+          "target: a stream >= 90% of one fixed maze)")
     for label, knobs in (("static", {}), ("2 pedestrians", {"pedestrians": 2})):
-        fixed = bench_env(world(layout=mazes.generate(1, **knobs)), seconds)
-        pool = bench_env(world(layouts=[mazes.generate(1, **knobs)]), seconds)
-        stream = bench_env(world(layouts=mazes.stream(seed=0, **knobs)), seconds)
+        envs = {"fixed": world(layout=mazes.generate(1, **knobs)), "pool": world(layouts=[mazes.generate(1, **knobs)]),
+                "stream": world(layouts=mazes.stream(seed=0, **knobs))}
+        rates = {k: [] for k in envs}
+        for _ in range(rounds):
+            for k, env in envs.items():
+                rates[k].append(bench_env(env, seconds))
+        fixed, pool, stream = (float(np.mean(rates[k])) for k in envs)
         print(f"  {label:<14} one fixed maze {fixed:7.0f}; the wall pool with that maze {pool:7.0f} "
               f"({pool / fixed:.0%}); a stream, a new maze every episode {stream:7.0f} ({stream / fixed:.0%})",
               flush=True)
+    sim = BatchedSimulator(num_envs=num_envs, seed=0, layouts=mazes.stream(seed=0, pedestrians=2))
+    sim.reset()
+    count = 200
+    t0 = time.perf_counter()
+    drawn = [sim.mazes.draw(sim.rngs[0]) for _ in range(3 * count)]
+    generate = (time.perf_counter() - t0) / len(drawn)
+
+    def per_switch(fn, batch) -> float:
+        t0 = time.perf_counter()
+        for k, maze in enumerate(batch):
+            fn(k % num_envs, maze)
+        return (time.perf_counter() - t0) / len(batch)
+
+    fields = sim._pool_fields
+    walls = per_switch(lambda i, m: switch_pool({f: v[i] for f, v in fields.items()}, sim.index, m,
+                                                sim.routes.active[i]), drawn[:count])
+    route = per_switch(lambda i, m: sim._set_episode(i, sim._episode_layout(m, m.goal)), drawn[count:2 * count])
+    whole = per_switch(sim._switch, drawn[2 * count:])
+    print(f"  switching one sub-env to a new maze (2 pedestrians): {whole * 1e3:.2f} ms (target <= 1 ms): its walls "
+          f"and bounding volumes {walls * 1e3:.2f} ms, its route, distance map and hint points {route * 1e3:.2f} ms; "
+          f"generating a maze {generate * 1e3:.2f} ms", flush=True)
 
 
 def bench_bodies(layout: str, sizes: list[int], fast_sizes: list[int], seconds: float) -> None:

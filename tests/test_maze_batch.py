@@ -1,10 +1,12 @@
 """A different maze in every sub-env of one batch: walls switched per simulation, no recompilation."""
 
+import mujoco
 import numpy as np
 import pytest
 from torchrl.envs.utils import check_env_specs
 
 from guidedog.envs import make_env, mazes
+from guidedog.envs.arena import wall_boxes
 from guidedog.envs.gait import Macro
 from guidedog.envs.simulator import BatchedSimulator
 
@@ -42,10 +44,10 @@ def test_collisions_follow_each_sub_env_s_walls(three):
              and not b.walls[r, c + 2]]
     r, c = cells[0]  # free in both; its east neighbour a wall in maze a only
     xy = a.cell_to_world((r, c))
-    # compiled with maze a and sub-env 1 switched to b (a wall switched off), or compiled with b and sub-env 0
-    # switched to a (a wall switched on: every cell is in the walls' bounding-volume hierarchy, so it collides)
+    # compiled with maze a and sub-env 1 switched to b (that wall gone), or compiled with b and sub-env 0 switched
+    # to a (a wall where none compiled: the pool's boxes move, and their bounding-volume tree is refitted)
     for compiled, switched in ((a, (1, b)), (b, (0, a))):
-        sim = BatchedSimulator(layouts=[compiled], num_envs=2, seed=0)
+        sim = BatchedSimulator(layouts=[compiled], num_envs=2, seed=0, max_wall_boxes=32)
         sim.reset()
         sim.set_maze(*switched)
         collided = np.zeros(2, dtype=bool)
@@ -79,8 +81,15 @@ def test_a_new_maze_every_k_episodes_from_a_stream_and_clear_errors(three):
     assert names[0::2] == names[1::2] and len(set(names)) == 3
     with pytest.raises(ValueError, match="'dynamic' has 5 pedestrians, more than the pool of 2 pedestrian bodies"):
         BatchedSimulator(layouts=["dynamic"], num_envs=2, max_pedestrians=2)
-    with pytest.raises(ValueError, match="max_pedestrians sizes the pedestrian pool"):
+    with pytest.raises(ValueError, match="max_pedestrians sizes a pool of per-"):
         BatchedSimulator("simple", max_pedestrians=2)
+    assert sim.mazes.max_wall_boxes == 48  # a stream's pool; a list's is the most boxes one of its mazes needs
+    assert BatchedSimulator(layouts=three, num_envs=1).mazes.max_wall_boxes == max(
+        len(wall_boxes(m.walls)) for m in three)
+    with pytest.raises(ValueError, match=r"'gen_s1' needs 18 wall boxes, more than the pool of 4: raise max_wall"):
+        BatchedSimulator(layouts=three, num_envs=1, max_wall_boxes=4)
+    with pytest.raises(ValueError, match="max_wall_boxes sizes a pool of per-"):
+        BatchedSimulator("simple", max_wall_boxes=4)
     with pytest.raises(ValueError, match="layouts must be a list of layouts or an iterator"):
         BatchedSimulator(layouts="simple")
     with pytest.raises(ValueError, match="compiled one maze"):
@@ -100,3 +109,22 @@ def test_the_torchrl_env_takes_layouts_and_its_state_restores_exactly(three):
     for _ in range(3):
         oa, ob = sim.step(actions), copy.step(actions)
         assert all(np.array_equal(oa[k], ob[k]) for k in oa)
+
+
+@pytest.mark.parametrize("pool", [0, 24])
+def test_the_wall_tree_refit_rebuilds_the_bounding_volumes_mujoco_compiles(three, pool):
+    """Moving a pool's boxes needs their bounding-volume tree refitted (else MuJoCo's midphase misses walls that
+    moved in): refitted from scratch, the tree matches the one MuJoCo compiled, merged boxes or pool alike."""
+    from dm_control import mjcf
+
+    from guidedog.envs.world import WallTree, World
+
+    world = World(three[0], wall_pool=pool)
+    model = mjcf.Physics.from_mjcf_model(world.mjcf_model).model.ptr
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, world.arena.walls_body.full_identifier)
+    tree = WallTree.from_model(model, body)
+    nodes = slice(model.body_bvhadr[body], model.body_bvhadr[body] + model.body_bvhnum[body])
+    compiled = model.bvh_aabb[nodes].copy()
+    model.bvh_aabb[nodes] = 0.0
+    tree.refit(model.bvh_aabb, model.geom_pos, model.geom_size)
+    np.testing.assert_allclose(model.bvh_aabb[nodes], compiled, rtol=0, atol=1e-12)

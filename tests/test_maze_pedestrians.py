@@ -241,5 +241,5 @@ def test_load_takes_layouts_and_runs_as_the_batched_simulator(four, body):
         if ts.last():
             ts, obs = env.reset(), sim.reset()
     assert len(names) >= 2
-    with pytest.raises(ValueError, match="max_pedestrians sizes the pedestrian pool"):
+    with pytest.raises(ValueError, match="max_pedestrians sizes a pool of per-"):
         ge.load("simple", max_pedestrians=2)

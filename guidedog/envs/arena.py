@@ -11,7 +11,7 @@ from guidedog.envs.layout import Layout
 # geoms (robot.ROBOT_GEOM_GROUP).
 FLOOR_GROUP = 0
 OBSTACLE_GROUP = 1
-HIDDEN_GROUP = 3  # a wall cell of the pool that this simulation's maze leaves free: no contacts, no rays
+HIDDEN_GROUP = 3  # a pool's box that this simulation's maze leaves unused: no contacts, no rays
 WALL_HEIGHT = 0.5
 WALL_RGBA = (0.45, 0.45, 0.55, 1)
 
@@ -43,17 +43,25 @@ def wall_boxes(walls: np.ndarray) -> list[tuple[int, int, int, int]]:
     return boxes
 
 
+def box_geometry(layout: Layout, box) -> tuple[float, float, float, float]:
+    """A box ``(row0, col0, rows, cols)`` of :func:`wall_boxes` as its centre x, y and half-sizes x, y (metres)."""
+    r, c, nr, nc = box
+    centre = layout.cell_to_world((r + (nr - 1) / 2, c + (nc - 1) / 2))
+    return float(centre[0]), float(centre[1]), nc * layout.cell_size / 2, nr * layout.cell_size / 2
+
+
 class MazeArena(composer.Arena):
     """A composer arena whose walls are the layout's wall cells, all inside one body named ``walls``."""
 
-    def _build(self, layout: Layout, timestep: float = 0.005, name: str = "maze", wall_pool: bool = False):
-        """``wall_pool``: one box per grid cell (``wall_r_c``) instead of merged boxes, those of free cells hidden
-        (a group the LiDAR does not see, transparent), so a batch can give every simulation its own maze by
-        switching cells per simulation (``Batch.expand``; :func:`guidedog.envs.world.switch_pool`), with no
-        recompilation. Every cell compiles with contacts on: MuJoCo builds a body's bounding-volume hierarchy
-        from the geoms that collide at compile time only, so a cell compiled off would never collide once
-        switched on; whoever compiles the pool switches the free cells' contacts off (``World.compile`` does).
-        Boxes never move or resize, so the bounding volumes stay valid."""
+    def _build(self, layout: Layout, timestep: float = 0.005, name: str = "maze", wall_pool: int = 0):
+        """``wall_pool``: that many wall boxes (``wall_k``) instead of the layout's own merged boxes, so a batch can
+        give every simulation its own maze by placing, resizing and switching boxes per simulation
+        (``Batch.expand``; :func:`guidedog.envs.world.switch_pool`), with no recompilation. The boxes compile at
+        fixed spots spread over the grid in reading order (the order :func:`wall_boxes` places a maze's boxes),
+        whatever the layout, so every pool of one size has the same bounding-volume tree; every box compiles
+        with contacts on, because MuJoCo builds a body's bounding-volume hierarchy from the geoms that collide
+        at compile time only. Whoever places a maze's boxes also updates their bounding volumes and switches
+        the unused ones off (``World.compile`` does for the layout)."""
         super()._build(name=name)
         self._layout = layout
         model = self.mjcf_model
@@ -73,20 +81,18 @@ class MazeArena(composer.Arena):
         self._walls_body = model.worldbody.add("body", name="walls")
         cs = layout.cell_size
         if wall_pool:
-            for r in range(layout.shape[0]):
-                for c in range(layout.shape[1]):
-                    on = bool(layout.walls[r, c])
-                    x, y = layout.cell_to_world((r, c))
-                    self._walls_body.add(
-                        "geom", name=f"wall_{r}_{c}", type="box", size=(cs / 2, cs / 2, WALL_HEIGHT / 2),
-                        pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA if on else (*WALL_RGBA[:3], 0),
-                        group=OBSTACLE_GROUP if on else HIDDEN_GROUP, contype=1, conaffinity=1,
-                    )
+            spots = np.linspace(0, layout.shape[0] * layout.shape[1] - 1, int(wall_pool)).round().astype(int)
+            for k, spot in enumerate(spots):
+                x, y = layout.cell_to_world(divmod(int(spot), layout.shape[1]))
+                self._walls_body.add(
+                    "geom", name=f"wall_{k}", type="box", size=(cs / 2, cs / 2, WALL_HEIGHT / 2),
+                    pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA, group=OBSTACLE_GROUP, contype=1, conaffinity=1,
+                )
         for i, (r, c, nr, nc) in enumerate(() if wall_pool else wall_boxes(layout.walls)):
-            centre = layout.cell_to_world((r + (nr - 1) / 2, c + (nc - 1) / 2))
+            x, y, sx, sy = box_geometry(layout, (r, c, nr, nc))
             self._walls_body.add(
-                "geom", name=f"wall_{i}", type="box", size=(nc * cs / 2, nr * cs / 2, WALL_HEIGHT / 2),
-                pos=(centre[0], centre[1], WALL_HEIGHT / 2), rgba=WALL_RGBA, group=OBSTACLE_GROUP,
+                "geom", name=f"wall_{i}", type="box", size=(sx, sy, WALL_HEIGHT / 2),
+                pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA, group=OBSTACLE_GROUP,
             )
         # Pedestrians are attached under one body so one contact sensor can match them all.
         self._crowd_body = model.worldbody.add("body", name="crowd")

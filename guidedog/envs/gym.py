@@ -36,14 +36,16 @@ class GuideDogGymEnv(gym.Env):
                  observation_keys: Sequence[str] = DEFAULT_OBSERVATION_KEYS,
                  scales: Mapping[str, float] | None = None,
                  layouts: Sequence[str | Layout] | Iterator[Layout] | None = None, layout_every: int = 1,
-                 max_pedestrians: int | None = None, **options):
-        """``layouts``, ``layout_every``, ``max_pedestrians``: a new maze every ``layout_every`` episodes, drawn
-        from a list or taken from an iterator such as ``guidedog.envs.mazes.stream()``, as for
+                 max_pedestrians: int | None = None, max_wall_boxes: int | None = None, **options):
+        """``layouts``, ``layout_every``, ``max_pedestrians``, ``max_wall_boxes``: a new maze every
+        ``layout_every`` episodes, drawn from a list or taken from an iterator such as
+        ``guidedog.envs.mazes.stream()``, as for
         :class:`~guidedog.envs.simulator.BatchedSimulator` (``layout`` is then ignored)."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.sim = BatchedSimulator(layout, num_envs=1, seed=options.pop("seed", None), layouts=layouts,
-                                    layout_every=layout_every, max_pedestrians=max_pedestrians, **options)
+                                    layout_every=layout_every, max_pedestrians=max_pedestrians,
+                                    max_wall_boxes=max_wall_boxes, **options)
         self.render_mode = render_mode
         self._render_size = render_size
         self._renderer = None

@@ -216,13 +216,16 @@ class Layout:
         """Geodesic (4-connected BFS) distance to the goal in cells; ``inf`` in walls and unreachable cells."""
         return self._distance
 
-    def geodesic_distance(self, xy) -> np.ndarray:
+    def geodesic_distance(self, xy, maps: np.ndarray | None = None, rows: np.ndarray | None = None) -> np.ndarray:
         """Geodesic (wall-aware) distance to the goal in metres from world position(s) ``(..., 2)``.
 
         Continuous within a cell: the smallest ``BFS distance of c + straight distance to c's centre`` over the
         position's cell and its 4 neighbours ``c``. It equals the BFS distance at cell centres and falls
         smoothly as the robot walks towards the goal, so progress shaping pays every step, not once a cell.
         ``inf`` where no neighbouring cell reaches the goal.
+
+        ``maps`` (B, rows, cols) and ``rows`` (n,): position k (``xy`` is (n, 2)) reads distance map
+        ``maps[rows[k]]`` instead of this layout's, so many mazes (or goals) on this grid take one vectorised call.
         """
         xy = np.asarray(xy, dtype=float)
         cells = self.world_to_cell(xy)
@@ -232,7 +235,8 @@ class Layout:
             inside = (r >= 0) & (r < self.shape[0]) & (c >= 0) & (c < self.shape[1])
             r, c = np.clip(r, 0, self.shape[0] - 1), np.clip(c, 0, self.shape[1] - 1)
             centre = self.cell_to_world(np.stack([r, c], axis=-1))
-            value = self._distance[r, c] * self.cell_size + np.linalg.norm(xy - centre, axis=-1)
+            cells_distance = self._distance[r, c] if maps is None else maps[rows, r, c]
+            value = cells_distance * self.cell_size + np.linalg.norm(xy - centre, axis=-1)
             best = np.where(inside & (value < best), value, best)
         return best
 
@@ -241,22 +245,20 @@ class Layout:
         return self._bfs((int(cell[0]), int(cell[1])))
 
     def _bfs(self, source: Cell) -> np.ndarray:
-        dist = np.full(self.shape, np.inf)
-        dist[source] = 0
-        queue = deque([source])
+        rows, cols = self.shape
+        blocked = self.walls.tolist()  # Python lists: a scalar lookup costs a fraction of numpy's
+        dist = [[np.inf] * cols for _ in range(rows)]
+        dist[source[0]][source[1]] = 0
+        queue = deque([(source[0], source[1])])
         while queue:
             r, c = queue.popleft()
+            step = dist[r][c] + 1
             for dr, dc in _MOVES:
                 nr, nc = r + dr, c + dc
-                if (
-                    0 <= nr < self.shape[0]
-                    and 0 <= nc < self.shape[1]
-                    and not self.walls[nr, nc]
-                    and dist[nr, nc] == np.inf
-                ):
-                    dist[nr, nc] = dist[r, c] + 1
+                if 0 <= nr < rows and 0 <= nc < cols and not blocked[nr][nc] and dist[nr][nc] == np.inf:
+                    dist[nr][nc] = step
                     queue.append((nr, nc))
-        return dist
+        return np.array(dist, dtype=float)
 
     def route_hint_points(self, lookahead: float = 1.0) -> np.ndarray:
         """(rows, cols, 2) world point ``lookahead`` metres (k whole cells) down the geodesic route to the goal from
@@ -295,52 +297,72 @@ class Layout:
             cache[lookahead] = points
         return cache[lookahead]
 
-    def route_hint(self, xy, heading, lookahead: float = 1.0) -> np.ndarray:
+    def route_hint(self, xy, heading, lookahead: float = 1.0, points: np.ndarray | None = None,
+                   rows: np.ndarray | None = None) -> np.ndarray:
         """Unit vector (..., 2), in the robot's frame (x ahead, y left), towards the route hint point of the cell
-        each position ``xy`` (..., 2) lies in; ``heading`` (...) in radians (see :meth:`route_hint_points`)."""
+        each position ``xy`` (..., 2) lies in; ``heading`` (...) in radians (see :meth:`route_hint_points`).
+        ``points`` (B, rows, cols, 2) and ``rows`` (n,): position k reads ``points[rows[k]]``, route hint points of
+        other mazes or goals on this grid, instead of this layout's (as :meth:`geodesic_distance`'s ``maps``)."""
         xy, heading = np.asarray(xy, dtype=float), np.asarray(heading, dtype=float)
         cells = self.world_to_cell(xy)
-        local = egocentric(self.route_hint_points(lookahead)[cells[..., 0], cells[..., 1]] - xy, heading)
+        target = self.route_hint_points(lookahead)[cells[..., 0], cells[..., 1]] if points is None else \
+            points[rows, cells[..., 0], cells[..., 1]]
+        local = egocentric(target - xy, heading)
         norm = np.linalg.norm(local, axis=-1, keepdims=True)
         return np.where(norm > 1e-9, local / np.maximum(norm, 1e-9), 0.0)
 
     def shortest_path(self, start: Cell | None = None, goal: Cell | None = None) -> list[Cell]:
         """A* (4-connected, Manhattan heuristic) from ``start`` to ``goal``: the list of cells, both ends included.
 
-        Ties are broken towards the straightest path, so the route has no needless zig-zags.
+        Ties are broken towards the straightest path, so the route has no needless zig-zags. The route from the
+        layout's own start to its own goal is cached (every episode on a maze asks for it).
         """
+        if start is None and goal is None:
+            cache = self.__dict__.setdefault("_route", [])
+            if not cache:
+                cache.append(self._a_star(self.start, self.goal))
+            return list(cache[0])
         start = tuple(start) if start is not None else self.start
         goal = tuple(goal) if goal is not None else self.goal
+        return self._a_star(start, goal)
+
+    def _a_star(self, start: Cell, goal: Cell) -> list[Cell]:
         self._check_cell(start, "path start")
         self._check_cell(goal, "path goal")
-
-        def h(cell: Cell) -> int:
-            return abs(cell[0] - goal[0]) + abs(cell[1] - goal[1])
-
-        # state = (cell, incoming direction); cost = (steps, turns) so straight paths win ties
-        open_heap: list = [(h(start), 0, 0, start, -1)]
-        best: dict = {(start, -1): (0, 0)}
+        rows, cols = self.shape
+        free = (~self.walls).ravel().tolist()
+        gr, gc = int(goal[0]), int(goal[1])
+        # cells as flat indices r * cols + c (ordered as (r, c) tuples, so heap ties pop in the same order), a
+        # state as (cell, incoming direction), a cost (steps, turns) as steps * 4096 + turns: straight paths win
+        moves = [(nd, dr * cols + dc, dr, dc) for nd, (dr, dc) in enumerate(_MOVES)]
+        source = int(start[0]) * cols + int(start[1])
+        target = gr * cols + gc
+        open_heap: list = [(abs(int(start[0]) - gr) + abs(int(start[1]) - gc), 0, 0, source, -1)]
+        best: dict = {(source, -1): 0}
         parent: dict = {}
         while open_heap:
             _, steps, turns, cell, d = heapq.heappop(open_heap)
-            if cell == goal:
+            if cell == target:
                 path = [cell]
                 key = (cell, d)
                 while key in parent:
                     key = parent[key]
                     path.append(key[0])
-                return path[::-1]
-            if best.get((cell, d), (np.inf, np.inf)) < (steps, turns):
+                return [divmod(k, cols) for k in path[::-1]]
+            if best.get((cell, d), 1 << 62) < steps * 4096 + turns:
                 continue
-            for nd, (dr, dc) in enumerate(_MOVES):
-                nxt = (cell[0] + dr, cell[1] + dc)
-                if not (0 <= nxt[0] < self.shape[0] and 0 <= nxt[1] < self.shape[1]) or self.walls[nxt]:
+            r, c = divmod(cell, cols)
+            for nd, offset, dr, dc in moves:
+                nr, nc = r + dr, c + dc
+                nxt = cell + offset
+                if not (0 <= nr < rows and 0 <= nc < cols) or not free[nxt]:
                     continue
-                cost = (steps + 1, turns + (d != -1 and nd != d))
-                if cost < best.get((nxt, nd), (np.inf, np.inf)):
+                n_turns = turns + (d != -1 and nd != d)
+                cost = (steps + 1) * 4096 + n_turns
+                if cost < best.get((nxt, nd), 1 << 62):
                     best[(nxt, nd)] = cost
                     parent[(nxt, nd)] = (cell, d)
-                    heapq.heappush(open_heap, (cost[0] + h(nxt), cost[0], cost[1], nxt, nd))
+                    heapq.heappush(open_heap, (steps + 1 + abs(nr - gr) + abs(nc - gc), steps + 1, n_turns, nxt, nd))
         raise LayoutError(f"layout {self.name!r}: no path from {start} to {goal}")
 
     def shortest_path_length(self) -> float:

@@ -120,14 +120,16 @@ class BatchedSimulator:
         layout_every: int = 1,
         body: str = "quadruped",
         max_pedestrians: int | None = None,
+        max_wall_boxes: int | None = None,
         **options,
     ):
         """``layouts``: a different maze in every sub-env, all in this one batch: a list (each reset draws one
         from the sub-env's stream) or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the
-        next), a new one every ``layout_every`` episodes. The world then holds one wall box per grid cell, switched
-        on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. It also holds a pool
-        of ``max_pedestrians`` pedestrian bodies (default: the most any layout of a list has; for an iterator, as
-        many as its first maze has): sub-env i's first ones walk its own maze's loops (per-world routes,
+        next), a new one every ``layout_every`` episodes. The world then holds a pool of ``max_wall_boxes`` wall
+        boxes (default: the most merged boxes a layout of the list needs; 48 for an iterator), placed, sized and
+        switched on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. It also
+        holds a pool of ``max_pedestrians`` pedestrian bodies (default: the most any layout of a list has; for an
+        iterator, as many as its first maze has): sub-env i's first ones walk its own maze's loops (per-world routes,
         :class:`~guidedog.envs.pedestrians.BatchedRoutes`), the others are parked outside the grid, with no
         contacts, hidden from the LiDAR and transparent. A maze with more pedestrians than the pool is an error.
 
@@ -141,9 +143,10 @@ class BatchedSimulator:
         if configs.pop("camera", False):
             raise ValueError("the batched simulator has no camera observation; use guidedog.envs.load(camera=True)")
         configs.pop("camera_size", None)
-        if layouts is None and max_pedestrians is not None:
-            raise ValueError("max_pedestrians sizes the pedestrian pool of per-sub-env mazes: give layouts= too")
-        self.mazes = None if layouts is None else MazeSource(layouts, max_pedestrians)
+        for key, value in (("max_pedestrians", max_pedestrians), ("max_wall_boxes", max_wall_boxes)):
+            if layouts is None and value is not None:
+                raise ValueError(f"{key} sizes a pool of per-sub-env mazes: give layouts= too")
+        self.mazes = None if layouts is None else MazeSource(layouts, max_pedestrians, max_wall_boxes)
         if self.mazes is not None:
             layout = self.mazes.first
         self.layout = resolve_layout(layout)
@@ -158,7 +161,7 @@ class BatchedSimulator:
         self.randomisation = randomisation or Randomisation()
         self.body = make_body(body, self.gait)
         pool = self.mazes is not None
-        self.world = World(self.layout, self.gait, wall_pool=pool, body=self.body,
+        self.world = World(self.layout, self.gait, wall_pool=self.mazes.max_wall_boxes if pool else 0, body=self.body,
                            pedestrians=self.mazes.max_pedestrians if pool else None)
         self.model = self.world.compile()
         self.index = WorldIndex.from_world(self.world, self.model)
@@ -175,6 +178,9 @@ class BatchedSimulator:
         self.episode_layouts: list[EpisodeLayout] = [base] * self.num_envs  # what each sub-env's episode runs
         self._goal_xy = np.tile(np.asarray(self.layout.goal_xy, dtype=float), (self.num_envs, 1))
         self._start_geodesic = np.full(self.num_envs, base.start_geodesic)
+        self._distance_maps = np.broadcast_to(self.layout.distance_map, (self.num_envs, *self.layout.shape)).copy()
+        self._hint_points = np.broadcast_to(self.layout.route_hint_points(self.hint_cfg.route_hint_lookahead),
+                                            (self.num_envs, *self.layout.shape, 2)).copy()
         self._qpos, self._qvel = self.batch.bind("qpos"), self.batch.bind("qvel")
         self._time = self.batch.bind("time")
         self._ctrl = self.batch.bind("ctrl")
@@ -183,7 +189,7 @@ class BatchedSimulator:
         self.steps = np.zeros(n, dtype=np.int64)
         self.episodes_on_layout = np.full(n, -1, dtype=np.int64)  # -1: no maze drawn yet (a wall pool only)
         if self.world.wall_pool:
-            self._cell_fields = {f: self.batch.expand(f) for f in POOL_GEOM_FIELDS}
+            self._pool_fields = {f: self.batch.expand(f) for f in POOL_GEOM_FIELDS}
         self.start_probability = np.zeros(n)  # the curriculum probability each sub-env's episode started with
         self.ped_targets = np.zeros((n, p), dtype=np.int64)
         self.ped_speeds = np.zeros((n, p))
@@ -253,11 +259,9 @@ class BatchedSimulator:
                 walking = self.routes.count
             if dist.goal == "random":
                 goals = self._goal_cells(maze)
-                self.episode_layouts[i] = self._episode_layout(maze, goals[self.rngs[i].randint(len(goals))])
+                self._set_episode(i, self._episode_layout(maze, goals[self.rngs[i].randint(len(goals))]))
             elif self.episode_layouts[i].layout is not maze:
-                self.episode_layouts[i] = self._episode_layout(maze, maze.goal)
-            self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
-            self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
+                self._set_episode(i, self._episode_layout(maze, maze.goal))
             xy, yaw = self._sample_start(self.rngs[i], positions[:walking], self.start_probability[i],
                                          self.episode_layouts[i])
             self._qpos[i, idx.robot_qpos] = self.body.standing_qpos(xy, yaw, self.world.robot.standing_height)
@@ -339,12 +343,21 @@ class BatchedSimulator:
 
     def _switch(self, i: int, maze: Layout) -> None:
         self.routes.set_world(i, maze)
-        switch_pool({f: v[i] for f, v in self._cell_fields.items()}, self.index, maze.walls, self.routes.active[i])
+        switch_pool({f: v[i] for f, v in self._pool_fields.items()}, self.index, maze, self.routes.active[i])
         if self.routes.count:
             idx = self.index
             self._qpos[i, idx.ped_qpos], self.ped_targets[i], self.ped_speeds[i] = self.routes.placed(i)
             self._qvel[i, idx.ped_qvel] = 0.0
-        self.episode_layouts[i] = self._episode_layout(maze, maze.goal)
+        self._set_episode(i, self._episode_layout(maze, maze.goal))
+
+    def _set_episode(self, i: int, episode: EpisodeLayout) -> None:
+        """Sub-env ``i`` runs ``episode`` (a maze and a goal): its goal, the start's distance to it, and its
+        distance map and route hint points, rows of the arrays every step reads in one vectorised call."""
+        self.episode_layouts[i] = episode
+        self._goal_xy[i] = episode.layout.goal_xy
+        self._start_geodesic[i] = episode.start_geodesic
+        self._distance_maps[i] = episode.layout.distance_map
+        self._hint_points[i] = episode.layout.route_hint_points(self.hint_cfg.route_hint_lookahead)
 
     def _sample_start(self, rng: np.random.RandomState, pedestrians: np.ndarray, probability: float,
                       episode: EpisodeLayout) -> tuple[np.ndarray, float]:
@@ -469,28 +482,25 @@ class BatchedSimulator:
         for k, v in values.items():
             self._obs[k][ids] = v
 
-    def _per_goal(self, ids: np.ndarray, method: str, *arrays, **kwargs) -> np.ndarray:
-        """``Layout.<method>(*arrays, **kwargs)`` of each sub-env's own episode layout, for the rows ``arrays``
-        hold of ``ids``: one vectorised call per distinct maze and goal."""
-        episodes = [self.episode_layouts[i] for i in ids]
-        if all(e is episodes[0] for e in episodes):
-            return getattr(episodes[0].layout, method)(*arrays, **kwargs)
-        out = None
-        for episode in set(episodes):
-            members = np.array([e is episode for e in episodes])
-            value = getattr(episode.layout, method)(*(a[members] for a in arrays), **kwargs)
-            if out is None:
-                out = np.empty((len(ids), *value.shape[1:]), dtype=value.dtype)
-            out[members] = value
-        return out
+    def _one_episode(self, ids: np.ndarray) -> EpisodeLayout | None:
+        """The episode layout all of ``ids`` share, or None if their mazes or goals differ."""
+        first = self.episode_layouts[ids[0]]
+        return first if all(self.episode_layouts[i] is first for i in ids) else None
 
     def _geodesic(self, ids: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """Metres to each sub-env's own goal along the grid."""
-        return self._per_goal(ids, "geodesic_distance", xy)
+        """Metres to each sub-env's own goal along the grid: one vectorised call over every sub-env's own map."""
+        one = self._one_episode(ids)
+        if one is not None:
+            return one.layout.geodesic_distance(xy)
+        return self.layout.geodesic_distance(xy, maps=self._distance_maps, rows=ids)
 
     def _route_hint(self, ids: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
         """The direction (robot frame) down each sub-env's own route."""
-        return self._per_goal(ids, "route_hint", xy, heading, lookahead=self.hint_cfg.route_hint_lookahead)
+        lookahead = self.hint_cfg.route_hint_lookahead
+        one = self._one_episode(ids)
+        if one is not None:
+            return one.layout.route_hint(xy, heading, lookahead=lookahead)
+        return self.layout.route_hint(xy, heading, lookahead=lookahead, points=self._hint_points, rows=ids)
 
     @property
     def start_geodesic(self) -> float:
@@ -566,16 +576,14 @@ class BatchedSimulator:
         if "episodes_on_layout" in state:
             self.episodes_on_layout[:] = state["episodes_on_layout"]
         for i, goal in enumerate(state.get("goals", [])):
-            self.episode_layouts[i] = self._episode_layout(self.episode_layouts[i].maze, goal)
-            self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
-            self._start_geodesic[i] = self.episode_layouts[i].start_geodesic
+            self._set_episode(i, self._episode_layout(self.episode_layouts[i].maze, goal))
 
     def scene_model(self, i: int = 0, model: mujoco.MjModel | None = None) -> mujoco.MjModel:
         """The world model as sub-env ``i`` has it, for drawing: a copy (or ``model``, updated in place) with its
         maze's walls and pedestrians (a pool's per-simulation fields) and its goal and start markers."""
         model = model if model is not None else copy.deepcopy(self.model)
         if self.world.wall_pool:
-            for f, values in self._cell_fields.items():
+            for f, values in self._pool_fields.items():
                 getattr(model, f)[...] = values[i]
         episode = self.episode_layouts[i]
         for site, xy in zip(self.index.marker_sites, (self._goal_xy[i], episode.layout.start_xy)):

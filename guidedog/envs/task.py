@@ -70,16 +70,18 @@ class Navigate(composer.Task):
         layouts: Sequence[str | Layout] | Iterator[Layout] | None = None,
         layout_every: int = 1,
         max_pedestrians: int | None = None,
+        max_wall_boxes: int | None = None,
     ):
-        if layouts is None and max_pedestrians is not None:
-            raise ValueError("max_pedestrians sizes the pedestrian pool of per-episode mazes: give layouts= too")
+        for key, value in (("max_pedestrians", max_pedestrians), ("max_wall_boxes", max_wall_boxes)):
+            if layouts is None and value is not None:
+                raise ValueError(f"{key} sizes a pool of per-episode mazes: give layouts= too")
         if not (isinstance(layout_every, int | np.integer) and layout_every >= 1):
             raise ValueError(f"layout_every must be a positive int of episodes, got {layout_every!r}")
-        self._mazes = None if layouts is None else MazeSource(layouts, max_pedestrians)
+        self._mazes = None if layouts is None else MazeSource(layouts, max_pedestrians, max_wall_boxes)
         if self._mazes is not None:
             layout = self._mazes.first
         self._layout_every, self._episodes_on_layout = int(layout_every), -1
-        self._world = World(layout, gait, body=body, wall_pool=self._mazes is not None,
+        self._world = World(layout, gait, body=body, wall_pool=0 if self._mazes is None else self._mazes.max_wall_boxes,
                             pedestrians=None if self._mazes is None else self._mazes.max_pedestrians)
         self._routes = self._world.routes if self._mazes is None else \
             BatchedRoutes(layout, 1, len(self._world.pedestrians))
@@ -345,7 +347,7 @@ def split_options(options: Mapping) -> dict:
 
 def load(layout: str | Layout = "simple", seed: int | None = 0, body: str = "quadruped",
          layouts: Sequence[str | Layout] | Iterator[Layout] | None = None, layout_every: int = 1,
-         max_pedestrians: int | None = None, **options) -> composer.Environment:
+         max_pedestrians: int | None = None, max_wall_boxes: int | None = None, **options) -> composer.Environment:
     """The guide-dog world as a ``dm_env.Environment`` (a composer environment).
 
     ``layout``: a built-in name, a path, map text or a :class:`Layout`. ``seed`` fixes the pedestrians' speeds
@@ -353,11 +355,12 @@ def load(layout: str | Layout = "simple", seed: int | None = 0, body: str = "qua
     :class:`CrowdConfig` and :class:`ThesisReward` (its fields prefixed ``thesis_``), e.g. ``time_limit=300``,
     ``num_beams=64``, ``thesis_goal=50``, plus ``camera=True`` for the egocentric camera observation.
     ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`). ``layouts``, ``layout_every``,
-    ``max_pedestrians``: a new maze every ``layout_every`` episodes from a list (drawn with the seeded random
-    state) or an iterator, wall pool and pedestrian pool switched in this one model (:class:`Navigate`); with
-    the same seed and actions it runs as ``BatchedSimulator(layouts=..., num_envs=1, seed=seed)``.
+    ``max_pedestrians``, ``max_wall_boxes``: a new maze every ``layout_every`` episodes from a list (drawn with
+    the seeded random state) or an iterator, wall pool and pedestrian pool switched in this one model
+    (:class:`Navigate`); with the same seed and actions it runs as
+    ``BatchedSimulator(layouts=..., num_envs=1, seed=seed)``.
     """
     task = Navigate(resolve_layout(layout), body=body, layouts=layouts, layout_every=layout_every,
-                    max_pedestrians=max_pedestrians, **split_options(options))
+                    max_pedestrians=max_pedestrians, max_wall_boxes=max_wall_boxes, **split_options(options))
     return composer.Environment(task, random_state=seed, legacy_step=False, strip_singleton_obs_buffer_dim=True,
                                 raise_exception_on_physics_error=False)

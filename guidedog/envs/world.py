@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP, MazeArena
+from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP, MazeArena, box_geometry, wall_boxes
 from guidedog.envs.bodies import FastBodyDriver, QuadrupedBody, make_body
 from guidedog.envs.gait import GaitConfig
 from guidedog.envs.layout import Layout, resolve_layout
@@ -29,14 +29,16 @@ class World:
     included: walking head-on into a wall, the toes are often the only geoms that touch it.
     """
 
-    def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: bool = False,
+    def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: int = 0,
                  body: str | QuadrupedBody | FastBodyDriver = "quadruped", pedestrians: int | None = None):
-        """``body``: "quadruped" (default), "fast", or a body object of :mod:`guidedog.envs.bodies`.
+        """``wall_pool``: 0 (the layout's own merged wall boxes), or a pool of that many boxes for worlds that
+        switch layouts (:class:`~guidedog.envs.arena.MazeArena`).
+        ``body``: "quadruped" (default), "fast", or a body object of :mod:`guidedog.envs.bodies`.
         ``pedestrians``: how many pedestrian bodies the world holds (default: the layout's pedestrians), a pool
         for worlds that switch layouts; those beyond a layout's own are parked by whoever switches them."""
         self.layout = layout
         self.gait = gait or GaitConfig()
-        self.wall_pool = wall_pool
+        self.wall_pool = int(wall_pool)
         self.body = make_body(body, self.gait) if isinstance(body, str) else body
         self.arena = MazeArena(layout, timestep=self.body.timestep, wall_pool=wall_pool)
         self.robot = self.body.entity()
@@ -79,7 +81,7 @@ class World:
         """Switch a compiled pool world's own model fields to ``layout`` (its walls and its pedestrians)."""
         index = index or WorldIndex.from_world(self, model)
         fields = {f: getattr(model, f) for f in POOL_GEOM_FIELDS}
-        switch_pool(fields, index, layout.walls, np.arange(len(self.pedestrians)) < len(layout.pedestrians))
+        switch_pool(fields, index, layout, np.arange(len(self.pedestrians)) < len(layout.pedestrians))
 
 
 @dataclass
@@ -97,7 +99,8 @@ class WorldIndex:
     sensor: dict  # name -> slice into sensordata
     contact_rows: np.ndarray  # sensordata rows of the robot-vs-walls and robot-vs-crowd contact counts
     robot_bodies: np.ndarray  # body ids of the robot (excluded from its own LiDAR)
-    wall_cells: np.ndarray | None = None  # (rows, cols) geom ids of a wall pool's per-cell boxes, else None
+    wall_boxes: np.ndarray | None = None  # (K,) geom ids of a wall pool's boxes, else None
+    wall_tree: WallTree | None = None  # the bounding-volume tree of a wall pool's body
     ped_geoms: np.ndarray | None = None  # (P,) geom ids of the pedestrians' bodies
     marker_sites: np.ndarray | None = None  # site ids of the goal and start markers
 
@@ -124,12 +127,12 @@ class WorldIndex:
         contact_rows = np.array([sensor[n].start for n in physics_names.contact_sensors])
         torso = _id(model, mujoco.mjtObj.mjOBJ_BODY, physics_names.torso)
         robot_bodies = np.array([b for b in range(model.nbody) if _is_descendant(model, b, torso)])
-        wall_cells = None
+        wall_boxes = wall_tree = None
         if world.wall_pool:
             walls = world.arena.walls_body
-            rows, cols = world.layout.shape
-            wall_cells = np.array([[_id(model, mujoco.mjtObj.mjOBJ_GEOM, walls.find("geom", f"wall_{r}_{c}")
-                                        .full_identifier) for c in range(cols)] for r in range(rows)])
+            wall_boxes = np.array([_id(model, mujoco.mjtObj.mjOBJ_GEOM, walls.find("geom", f"wall_{k}").full_identifier)
+                                   for k in range(world.wall_pool)])
+            wall_tree = WallTree.from_model(model, _id(model, mujoco.mjtObj.mjOBJ_BODY, walls.full_identifier))
         return cls(
             robot_qpos=robot_qpos,
             robot_qvel=robot_qvel,
@@ -142,7 +145,8 @@ class WorldIndex:
             sensor=sensor,
             contact_rows=contact_rows,
             robot_bodies=robot_bodies,
-            wall_cells=wall_cells,
+            wall_boxes=wall_boxes,
+            wall_tree=wall_tree,
             ped_geoms=np.array([_id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in physics_names.ped_geoms],
                                dtype=np.int64),
             marker_sites=np.array([_id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in ("goal", "start")]),
@@ -172,13 +176,16 @@ class MazeSource:
     """Where a pool world's mazes come from: a list (each draw picks one with the drawing world's random stream)
     or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the next), and how many pedestrian
     bodies the pool holds: ``max_pedestrians``, default the most any layout of a list has, or for an iterator
-    as many as its first maze has (a stream of mazes with k pedestrians each needs no more). A maze with more
-    pedestrians than the pool, or on another grid, is a one-line error naming it."""
+    as many as its first maze has (a stream of mazes with k pedestrians each needs no more), and how many wall
+    boxes: ``max_wall_boxes``, default the most merged boxes any layout of a list needs, or for an iterator
+    ``STREAM_WALL_BOXES``. A maze with more pedestrians or boxes than the pool, or on another grid, is a
+    one-line error naming it."""
 
-    def __init__(self, layouts: Sequence[str | Layout] | Iterator[Layout], max_pedestrians: int | None = None):
-        if max_pedestrians is not None and not (isinstance(max_pedestrians, int | np.integer)
-                                                and max_pedestrians >= 0):
-            raise ValueError(f"max_pedestrians must be an int >= 0, got {max_pedestrians!r}")
+    def __init__(self, layouts: Sequence[str | Layout] | Iterator[Layout], max_pedestrians: int | None = None,
+                 max_wall_boxes: int | None = None):
+        for key, value, least in (("max_pedestrians", max_pedestrians, 0), ("max_wall_boxes", max_wall_boxes, 1)):
+            if value is not None and not (isinstance(value, int | np.integer) and value >= least):
+                raise ValueError(f"{key} must be an int >= {least}, got {value!r}")
         self.layouts: list[Layout] | None = None
         self.stream: Iterator[Layout] | None = None
         if isinstance(layouts, Iterator):
@@ -193,6 +200,10 @@ class MazeSource:
         self.first = drawn[0]
         most = max(len(m.pedestrians) for m in drawn)
         self.max_pedestrians = most if max_pedestrians is None else int(max_pedestrians)
+        most = max(len(wall_boxes(m.walls)) for m in drawn)
+        if max_wall_boxes is None:
+            max_wall_boxes = most if self.stream is None else max(most, STREAM_WALL_BOXES)
+        self.max_wall_boxes = int(max_wall_boxes)
         for maze in drawn:
             self.checked(maze)
 
@@ -205,6 +216,10 @@ class MazeSource:
         if len(maze.pedestrians) > self.max_pedestrians:
             raise ValueError(f"maze {maze.name!r} has {len(maze.pedestrians)} pedestrians, more than the pool of "
                              f"{self.max_pedestrians} pedestrian bodies: raise max_pedestrians")
+        boxes = len(wall_boxes(maze.walls))
+        if boxes > self.max_wall_boxes:
+            raise ValueError(f"maze {maze.name!r} needs {boxes} wall boxes, more than the pool of "
+                             f"{self.max_wall_boxes}: raise max_wall_boxes")
         return maze
 
     def draw(self, rng: np.random.RandomState) -> Layout:
@@ -214,19 +229,74 @@ class MazeSource:
         return self.layouts[rng.randint(len(self.layouts))]
 
 
-POOL_GEOM_FIELDS = ("geom_contype", "geom_conaffinity", "geom_group", "geom_rgba")
+POOL_GEOM_FIELDS = ("geom_contype", "geom_conaffinity", "geom_group", "geom_rgba", "geom_pos", "geom_size",
+                    "geom_aabb", "geom_rbound", "bvh_aabb")
+STREAM_WALL_BOXES = 48  # a stream's wall pool: twice the most boxes (24) of 500 default stream mazes
 
 
-def switch_pool(fields: dict[str, np.ndarray], index: WorldIndex, walls: np.ndarray, active: np.ndarray) -> None:
+@dataclass
+class WallTree:
+    """The bounding-volume tree MuJoCo compiled for a wall pool's body, to refit when its boxes move: its leaves
+    (node and geom ids), its inner nodes level by level from the deepest up (each level's nodes and their
+    children), and the body's inertial frame, in which MuJoCo keeps a body's bounding volumes."""
+
+    leaves: np.ndarray  # (L,) leaf node ids
+    leaf_geoms: np.ndarray  # (L,) the geom id of each leaf
+    levels: list[tuple[np.ndarray, np.ndarray]]  # per depth, deepest first: inner node ids (m,), children (m, 2)
+    rotation: np.ndarray  # (3, 3) the inertial frame's axes in the body frame (columns)
+    offset: np.ndarray  # (3,) the inertial frame's origin in the body frame
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, body: int) -> WallTree:
+        first, count = model.body_bvhadr[body], model.body_bvhnum[body]
+        nodes = np.arange(first, first + count)
+        geoms = model.bvh_nodeid[nodes]
+        children = model.bvh_child[nodes] + first  # MuJoCo counts children from the body's first node
+        inner, depth = geoms < 0, model.bvh_depth[nodes]
+        levels = [(nodes[inner & (depth == d)], children[inner & (depth == d)])
+                  for d in sorted(set(depth[inner].tolist()), reverse=True)]
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, model.body_iquat[body])
+        return cls(nodes[~inner], geoms[~inner], levels, rotation.reshape(3, 3), model.body_ipos[body].copy())
+
+    def refit(self, bvh_aabb: np.ndarray, geom_pos: np.ndarray, geom_size: np.ndarray) -> None:
+        """Set every node's (centre, half-size) box in ``bvh_aabb`` to bound its axis-aligned box geoms."""
+        bvh_aabb[self.leaves, :3] = (geom_pos[self.leaf_geoms] - self.offset) @ self.rotation
+        bvh_aabb[self.leaves, 3:] = geom_size[self.leaf_geoms] @ np.abs(self.rotation)
+        for nodes, children in self.levels:
+            box = bvh_aabb[children]  # (m, 2, 6)
+            lo = (box[..., :3] - box[..., 3:]).min(axis=1)
+            hi = (box[..., :3] + box[..., 3:]).max(axis=1)
+            bvh_aabb[nodes, :3], bvh_aabb[nodes, 3:] = (lo + hi) / 2, (hi - lo) / 2
+
+
+def switch_pool(fields: dict[str, np.ndarray], index: WorldIndex, layout: Layout, active: np.ndarray) -> None:
     """Set one simulation of a pool world to a maze: ``fields`` are its writable ``POOL_GEOM_FIELDS`` (a row of
-    ``Batch.expand``'s, or a model's own), ``walls`` (R, C) the wall cells switched on, ``active`` (K,) the
-    pedestrian bodies in use. Off (free cells, parked pedestrians): no contacts, a group the LiDAR does not see,
-    transparent. Nothing moves or resizes, so MuJoCo's bounding volumes stay valid."""
-    for ids, on in ((index.wall_cells, np.asarray(walls, dtype=bool)), (index.ped_geoms, np.asarray(active, bool))):
-        fields["geom_contype"][ids] = on
-        fields["geom_conaffinity"][ids] = on
-        fields["geom_group"][ids] = np.where(on, OBSTACLE_GROUP, HIDDEN_GROUP)
-        fields["geom_rgba"][ids, 3] = on
+    ``Batch.expand``'s, or a model's own), ``layout`` the maze whose merged wall boxes (:func:`wall_boxes`) the
+    pool's first boxes become, ``active`` (P,) the pedestrian bodies in use. Off (the pool's other boxes, parked
+    pedestrians): no contacts, a group the LiDAR does not see, transparent; an unused box also sits inside the
+    first one, so it widens no bounding volume. The boxes' bounding volumes (their own and the body's tree)
+    are refitted, so MuJoCo's collision culling and ray casts stay exact."""
+    boxes = wall_boxes(layout.walls)
+    ids = index.wall_boxes
+    if len(boxes) > len(ids):
+        raise ValueError(f"maze {layout.name!r} needs {len(boxes)} wall boxes, more than the pool's {len(ids)}: "
+                         "raise max_wall_boxes")
+    n, slots = len(boxes), np.arange(len(ids))
+    geometry = np.array([box_geometry(layout, b) for b in boxes]).reshape(n, 4)
+    fill = geometry[np.minimum(slots, n - 1)] if n else np.zeros((len(ids), 4))  # unused: inside the last box
+    used = slots < n
+    pos, size = fields["geom_pos"], fields["geom_size"]
+    pos[ids, :2] = fill[:, :2]
+    size[ids, :2] = np.where(used[:, None], fill[:, 2:], 0.01)
+    fields["geom_aabb"][ids, 3:] = size[ids]
+    fields["geom_rbound"][ids] = np.linalg.norm(size[ids], axis=1)
+    index.wall_tree.refit(fields["bvh_aabb"], pos, size)
+    for geoms, on in ((ids, used), (index.ped_geoms, np.asarray(active, bool))):
+        fields["geom_contype"][geoms] = on
+        fields["geom_conaffinity"][geoms] = on
+        fields["geom_group"][geoms] = np.where(on, OBSTACLE_GROUP, HIDDEN_GROUP)
+        fields["geom_rgba"][geoms, 3] = on
 
 
 def _id(model: mujoco.MjModel, kind, name: str) -> int:
