@@ -17,6 +17,7 @@ its best num_envs).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 
@@ -95,8 +96,8 @@ def breakdown(env, seconds: float) -> dict[str, float]:
     total = time.perf_counter() - t0
     sim.profile = False
     out = {k: 1e3 * v / calls for k, v in sim.timings.items()}
-    out["events + observation maths"] = 1e3 * sim.timings["step"] / calls - sum(out[k] for k in sim.timings
-                                                                                 if k != "step")
+    out["events + observation maths"] = 1e3 * sim.timings["step"] / calls - sum(
+        out[k] for k in ("physics rollout", "forward", "lidar rays"))
     out["TorchRL + FlatObservation"] = 1e3 * (total - sim.timings["step"]) / calls
     out["total"] = 1e3 * total / calls
     out.pop("step")
@@ -117,13 +118,16 @@ def bench_gym(layout: str, seconds: float) -> float:
     return calls / elapsed
 
 
-def bench_mazes(num_envs: int, seconds: float, rounds: int = 3) -> None:
-    """One fixed generated maze (merged wall boxes) against the wall pool with that maze, and a stream with a new
-    maze every episode (100-macro episodes, so resets happen), in one run: static mazes, then mazes with 2
-    pedestrians (the pool then also holds 2 pedestrian bodies, routes per sub-env). The three alternate for
-    ``rounds`` rounds (the mean of each), so a slow spell of this noisy VM does not fall on one of them. Then
-    what switching one sub-env to a new maze costs: the world's fields (walls placed and their bounding volumes
-    refitted, pedestrians), the maze's route, distance map and route-hint points, and generating it."""
+def bench_mazes(num_envs: int, seconds: float, rounds: int = 3, fixed_mazes: int = 4) -> None:
+    """A stream of mazes against fixed mazes, in one run, static and with 2 pedestrians, 100-macro episodes (so
+    resets happen). Fixed: each of the stream's first ``fixed_mazes`` mazes compiled alone (merged wall boxes),
+    the mean of their rates, since a maze's walls change what its physics costs (a single maze would be luck);
+    the pool: the same mazes as a list on the wall pool, each sub-env on one of them for good; the stream: a new
+    maze every episode. They alternate for ``rounds`` rounds, so a slow spell of this noisy VM does not fall on
+    one of them; beside each wall-clock rate, the CPU time per macro-step (all threads), which contention
+    disturbs less. Then what switching one sub-env to a new maze costs: the world's fields (walls placed, their
+    bounding volumes refitted, pedestrians), the maze's route, distance map and route-hint points, and generating
+    it."""
     from guidedog.envs import mazes
     from guidedog.envs.simulator import BatchedSimulator
     from guidedog.envs.world import switch_pool
@@ -133,19 +137,38 @@ def bench_mazes(num_envs: int, seconds: float, rounds: int = 3) -> None:
         env.reset()
         return env
 
-    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes (macro-steps/s, mean of {rounds} alternating rounds; "
-          "target: a stream >= 90% of one fixed maze)")
+    print(f"\nmazes, num_envs={num_envs}, 100-macro episodes: macro-steps/s and CPU us per macro-step, means of "
+          f"{rounds} alternating rounds (target: a stream >= 90% of fixed mazes)")
     for label, knobs in (("static", {}), ("2 pedestrians", {"pedestrians": 2})):
-        envs = {"fixed": world(layout=mazes.generate(1, **knobs)), "pool": world(layouts=[mazes.generate(1, **knobs)]),
+        first = list(itertools.islice(mazes.stream(seed=0, **knobs), fixed_mazes))
+        envs = {**{f"fixed {k}": world(layout=m) for k, m in enumerate(first)},
+                "pool": world(layouts=first, layout_every=2**62),
                 "stream": world(layouts=mazes.stream(seed=0, **knobs))}
-        rates = {k: [] for k in envs}
+        rate, cpu, physics = ({k: [] for k in envs} for _ in range(3))
         for _ in range(rounds):
             for k, env in envs.items():
-                rates[k].append(bench_env(env, seconds))
-        fixed, pool, stream = (float(np.mean(rates[k])) for k in envs)
-        print(f"  {label:<14} one fixed maze {fixed:7.0f}; the wall pool with that maze {pool:7.0f} "
-              f"({pool / fixed:.0%}); a stream, a new maze every episode {stream:7.0f} ({stream / fixed:.0%})",
-              flush=True)
+                sim = env.base_env.sim
+                sim.timings.clear()
+                sim.profile = True
+                c0 = time.process_time()
+                rate[k].append(bench_env(env, seconds))
+                sim.profile = False
+                steps = rate[k][-1] * seconds  # macro-steps measured (the warm-up call aside)
+                cpu[k].append((time.process_time() - c0) / steps)
+                physics[k].append((sim.timings["physics rollout"] + sim.timings["settle physics"]) / steps)
+        mean = {k: (float(np.mean(rate[k])), 1e6 * float(np.mean(cpu[k])), 1e6 * float(np.mean(physics[k])))
+                for k in envs}
+        fixed = [float(np.mean([mean[k][j] for k in envs if k.startswith("fixed")])) for j in range(3)]
+        print(f"  {label:<14} fixed mazes {fixed[0]:6.0f}/s {fixed[1]:5.0f} us", end="")
+        for k in ("pool", "stream"):
+            print(f"; {k} {mean[k][0]:6.0f}/s ({mean[k][0] / fixed[0]:.0%}) {mean[k][1]:5.0f} us "
+                  f"({fixed[1] / mean[k][1]:.0%})", end="")
+        # a maze's walls change its physics' cost; what the stream adds is the rest of a macro-step (wall clock)
+        rest = {k: 1e6 / v[0] - v[2] for k, v in [("fixed", fixed), *((k, mean[k]) for k in ("pool", "stream"))]}
+        same = (fixed[2] + rest["fixed"]) / (fixed[2] + rest["stream"])
+        print(f"\n  {'':<14} all but physics per macro-step: fixed {rest['fixed']:.0f} us, pool {rest['pool']:.0f}, "
+              f"stream {rest['stream']:.0f}; physics: fixed {fixed[2]:.0f} us, pool {mean['pool'][2]:.0f}, stream "
+              f"{mean['stream'][2]:.0f}; at the fixed mazes' physics the stream runs at {same:.0%}", flush=True)
     sim = BatchedSimulator(num_envs=num_envs, seed=0, layouts=mazes.stream(seed=0, pedestrians=2))
     sim.reset()
     count = 200

@@ -83,7 +83,7 @@ def test_a_new_maze_every_k_episodes_from_a_stream_and_clear_errors(three):
         BatchedSimulator(layouts=["dynamic"], num_envs=2, max_pedestrians=2)
     with pytest.raises(ValueError, match="max_pedestrians sizes a pool of per-"):
         BatchedSimulator("simple", max_pedestrians=2)
-    assert sim.mazes.max_wall_boxes == 48  # a stream's pool; a list's is the most boxes one of its mazes needs
+    assert sim.mazes.max_wall_boxes == 32  # a stream's pool; a list's is the most boxes one of its mazes needs
     assert BatchedSimulator(layouts=three, num_envs=1).mazes.max_wall_boxes == max(
         len(wall_boxes(m.walls)) for m in three)
     with pytest.raises(ValueError, match=r"'gen_s1' needs 18 wall boxes, more than the pool of 4: raise max_wall"):

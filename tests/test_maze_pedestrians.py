@@ -47,43 +47,40 @@ def face_a_pedestrian(sim, i, waypoints, num_waypoints):
                                             ("fast", "sidestep")])
 def test_each_sub_env_runs_as_a_one_maze_world_of_its_maze(four, body, avoidance):
     """Sub-env i of a batch of four mazes (2, 0, 3, 1 pedestrians; a pool of 3 bodies) against one-maze worlds of
-    maze i drawing the same streams (RandomState(seed + i)): bit for bit against one with the same per-cell wall
-    boxes (``layouts=[maze]``, its own pool of as many bodies as the maze has); against one compiled with merged
-    wall boxes (``BatchedSimulator(maze)``) to rounding (the quadruped; the fast body, a box sliding along the
-    walls, meets the seams between cell boxes, so there only until its first collision)."""
+    maze i drawing the same streams (RandomState(seed + i)): bit for bit against a pool world of that maze alone
+    (``layouts=[maze]``, pools of the same sizes); against one compiled with the maze's own wall boxes
+    (``BatchedSimulator(maze)``) to rounding, collisions included: the pool places the same merged boxes."""
     seed, kw = 10, dict(body=body, pedestrian_avoidance=avoidance)
     pool = on_their_mazes(four, seed=seed, **kw)
     assert pool.max_pedestrians == 3
     merged = [BatchedSimulator(m, num_envs=1, seed=seed + i, **kw) for i, m in enumerate(four)]
-    cells = [on_their_mazes([m], seed=seed + i, max_pedestrians=3, **kw) for i, m in enumerate(four)]
+    alone = [on_their_mazes([m], seed=seed + i, max_pedestrians=3, max_wall_boxes=pool.mazes.max_wall_boxes, **kw)
+             for i, m in enumerate(four)]
     pool.reset()
     for i in range(4):
         p = len(four[i].pedestrians)
-        for single in (merged[i], cells[i]):
+        for single in (merged[i], alone[i]):
             single.reset()
             assert np.array_equal(pool.pedestrian_positions[i, :p], single.pedestrian_positions[0, :p])
         assert pool.pedestrian_active[i].tolist() == [True] * p + [False] * (3 - p)
         if p:  # the robot walks into a pedestrian's way: giving way, collisions
             routes = merged[i].routes
-            for sim, k in ((merged[i], 0), (cells[i], 0), (pool, i)):
+            for sim, k in ((merged[i], 0), (alone[i], 0), (pool, i)):
                 face_a_pedestrian(sim, k, routes.waypoints[0], routes.num_waypoints[0])
     rng = np.random.default_rng(0)
-    collisions, touched = 0, np.zeros(4, dtype=bool)
+    collisions = 0
     for t in range(30):
         actions = rng.choice([int(Macro.FORWARD)] * 3 + [int(Macro.WAIT), int(Macro.TURN_LEFT)], size=4)
         obs = pool.step(actions)
-        for i, (one, same) in enumerate(zip(step_all(merged, actions), step_all(cells, actions))):
+        for i, (one, same) in enumerate(zip(step_all(merged, actions), step_all(alone, actions))):
             p = len(four[i].pedestrians)
             assert all(np.array_equal(obs[k][i], same[k][0]) for k in obs), (t, i)
-            assert np.array_equal(pool.pedestrian_positions[i, :p], cells[i].pedestrian_positions[0, :p])
-            if body == "fast" and touched[i]:
-                continue
+            assert np.array_equal(pool.pedestrian_positions[i, :p], alone[i].pedestrian_positions[0, :p])
             assert np.array_equal(obs["collision"][i], one["collision"][0]), (t, i)
             for key in ("lidar", "gps", "heading", "goal_vector", "geodesic_distance"):
                 np.testing.assert_allclose(obs[key][i], one[key][0], **TOL, err_msg=f"{key} t={t} i={i}")
             np.testing.assert_allclose(pool.pedestrian_positions[i, :p], merged[i].pedestrian_positions[0], **TOL)
             collisions += int(one["collision"][0, 0])
-            touched[i] |= one["collision"][0, 0]
     assert collisions > 0  # the comparison covered contacts with walls or people
     parked = ~pool.pedestrian_active
     assert np.array_equal(pool.pedestrian_positions[parked], np.broadcast_to(parking_spots(four[0], 3),
@@ -231,8 +228,8 @@ def test_load_takes_layouts_and_runs_as_the_batched_simulator(four, body):
         ts, obs = env.step(action), sim.step(np.array([action]))
         for key in ("collision", "reached_goal", "timed_out"):
             assert ts.observation[key][0] == obs[key][0, 0], key
-        # bit for bit for the quadruped; the fast body's heading and the LiDAR (mj_multiRay and Batch.ray against
-        # the per-cell boxes) differ in the last bit
+        # bit for bit for the quadruped; the fast body's heading and the LiDAR (mj_multiRay against Batch.ray)
+        # differ in the last bit
         for key in ("gps", "heading", "goal_vector", "lidar"):
             np.testing.assert_allclose(np.ravel(ts.observation[key]), obs[key][0], rtol=0, atol=1e-9, err_msg=key)
         assert ts.reward == pytest.approx(obs["reward"][0, 0], abs=1e-9)

@@ -43,11 +43,13 @@ def wall_boxes(walls: np.ndarray) -> list[tuple[int, int, int, int]]:
     return boxes
 
 
-def box_geometry(layout: Layout, box) -> tuple[float, float, float, float]:
-    """A box ``(row0, col0, rows, cols)`` of :func:`wall_boxes` as its centre x, y and half-sizes x, y (metres)."""
-    r, c, nr, nc = box
-    centre = layout.cell_to_world((r + (nr - 1) / 2, c + (nc - 1) / 2))
-    return float(centre[0]), float(centre[1]), nc * layout.cell_size / 2, nr * layout.cell_size / 2
+def box_geometry(layout: Layout, boxes) -> np.ndarray:
+    """Boxes ``(..., 4)`` of :func:`wall_boxes`, ``(row0, col0, rows, cols)``, as their centre x, y and half-sizes
+    x, y in metres ``(..., 4)``."""
+    boxes = np.asarray(boxes, dtype=float)
+    r, c, nr, nc = (boxes[..., k] for k in range(4))
+    centre = layout.cell_to_world(np.stack([r + (nr - 1) / 2, c + (nc - 1) / 2], axis=-1))
+    return np.concatenate([centre, np.stack([nc, nr], axis=-1) * layout.cell_size / 2], axis=-1)
 
 
 class MazeArena(composer.Arena):
@@ -89,7 +91,7 @@ class MazeArena(composer.Arena):
                     pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA, group=OBSTACLE_GROUP, contype=1, conaffinity=1,
                 )
         for i, (r, c, nr, nc) in enumerate(() if wall_pool else wall_boxes(layout.walls)):
-            x, y, sx, sy = box_geometry(layout, (r, c, nr, nc))
+            x, y, sx, sy = (float(v) for v in box_geometry(layout, (r, c, nr, nc)))
             self._walls_body.add(
                 "geom", name=f"wall_{i}", type="box", size=(sx, sy, WALL_HEIGHT / 2),
                 pos=(x, y, WALL_HEIGHT / 2), rgba=WALL_RGBA, group=OBSTACLE_GROUP,

@@ -326,6 +326,12 @@ class Layout:
         goal = tuple(goal) if goal is not None else self.goal
         return self._a_star(start, goal)
 
+    def share_route(self, other: Layout) -> None:
+        """Take ``other``'s cached A* route if it has one and the same walls, start and goal (so the same route)."""
+        route = other.__dict__.get("_route")
+        if route and other.start == self.start and other.goal == self.goal and np.array_equal(other.walls, self.walls):
+            self.__dict__["_route"] = list(route)
+
     def _a_star(self, start: Cell, goal: Cell) -> list[Cell]:
         self._check_cell(start, "path start")
         self._check_cell(goal, "path goal")

@@ -185,7 +185,9 @@ def generate(seed: int, *, name: str | None = None, **knobs) -> Layout:
         lines = _pedestrian_lines(layout, k, rng)
         if lines is None:
             continue
-        return Layout.from_text(text + "".join(lines), name=name, shape=GRID, cell_size=CELL_SIZE)
+        walking = Layout.from_text(text + "".join(lines), name=name, shape=GRID, cell_size=CELL_SIZE)
+        walking.share_route(layout)  # the same walls, start and goal: the A* route found above
+        return walking
     if longest < k.min_distance:
         raise LayoutError(f"maze seed {seed}: no start and goal {k.min_distance:g} m apart (geodesic) in "
                           f"{k.retries} mazes; the farthest found was {longest:g} m: lower min_distance or "

@@ -126,7 +126,7 @@ class BatchedSimulator:
         """``layouts``: a different maze in every sub-env, all in this one batch: a list (each reset draws one
         from the sub-env's stream) or an iterator such as ``guidedog.envs.mazes.stream()`` (each draw takes the
         next), a new one every ``layout_every`` episodes. The world then holds a pool of ``max_wall_boxes`` wall
-        boxes (default: the most merged boxes a layout of the list needs; 48 for an iterator), placed, sized and
+        boxes (default: the most merged boxes a layout of the list needs; 32 for an iterator), placed, sized and
         switched on or off per simulation (``Batch.expand``: no recompilation); ``layout`` is ignored. It also
         holds a pool of ``max_pedestrians`` pedestrian bodies (default: the most any layout of a list has; for an
         iterator, as many as its first maze has): sub-env i's first ones walk its own maze's loops (per-world routes,
@@ -280,8 +280,9 @@ class BatchedSimulator:
         self._ctrl[ids] = 0.0
         settle = np.zeros((len(ids), self.steps_per_macro, self.model.nu))
         settle[:, :, idx.robot_ctrl] = self.body.wait_controls()
-        for _ in range(SETTLE_MACROS):
-            self.batch.rollout(self.steps_per_macro, control=settle, record=(), ids=ids)
+        with self._timed("settle physics"):
+            for _ in range(SETTLE_MACROS):
+                self.batch.rollout(self.steps_per_macro, control=settle, record=(), ids=ids)
         self.steps[ids] = 0
         self.previous_action[ids] = Macro.WAIT
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))

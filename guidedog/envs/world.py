@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP, MazeArena, box_geometry, wall_boxes
+from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP, WALL_HEIGHT, MazeArena, box_geometry, wall_boxes
 from guidedog.envs.bodies import FastBodyDriver, QuadrupedBody, make_body
 from guidedog.envs.gait import GaitConfig
 from guidedog.envs.layout import Layout, resolve_layout
@@ -231,7 +231,8 @@ class MazeSource:
 
 POOL_GEOM_FIELDS = ("geom_contype", "geom_conaffinity", "geom_group", "geom_rgba", "geom_pos", "geom_size",
                     "geom_aabb", "geom_rbound", "bvh_aabb")
-STREAM_WALL_BOXES = 48  # a stream's wall pool: twice the most boxes (24) of 500 default stream mazes
+PARKED_BOX = ((0.0, 0.0, -5.0), (0.01, 0.01, 0.01))  # an unused pool box: small, 5 m under the floor
+STREAM_WALL_BOXES = 32  # a stream's wall pool: a third more than the most (24) 500 default stream mazes need
 
 
 @dataclass
@@ -257,7 +258,37 @@ class WallTree:
                   for d in sorted(set(depth[inner].tolist()), reverse=True)]
         rotation = np.zeros(9)
         mujoco.mju_quat2Mat(rotation, model.body_iquat[body])
-        return cls(nodes[~inner], geoms[~inner], levels, rotation.reshape(3, 3), model.body_ipos[body].copy())
+        tree = cls(nodes[~inner], geoms[~inner], levels, rotation.reshape(3, 3), model.body_ipos[body].copy())
+        tree.root, tree.kids = int(first), {int(n): (int(a), int(b)) for n, (a, b) in zip(nodes, children) if a >= 0}
+        tree.leaf_of = {int(n): int(g) for n, g in zip(nodes[~inner], geoms[~inner])}
+        tree.size = dict.fromkeys(tree.leaf_of, 1)  # leaves under each node, counted from the deepest level up
+        for level_nodes, level_children in levels:
+            for n, (a, b) in zip(level_nodes, level_children):
+                tree.size[int(n)] = tree.size[int(a)] + tree.size[int(b)]
+        return tree
+
+    def assign(self, centres: np.ndarray) -> dict[int, int]:
+        """Which box (an index into ``centres`` (n, 2), or -1 for none) each leaf geom holds: split at every node
+        along the boxes' wider extent, the left subtree taking as many as it has leaves. So each subtree holds
+        boxes near each other, and the leaves left over fill whole subtrees at the right, which a caller parks
+        far from the maze: the compiled tree culls them at their top and culls the maze as tightly as its
+        shape allows, whatever the pool's size."""
+        out: dict[int, int] = {}
+
+        def place(node: int, members: np.ndarray) -> None:
+            if node in self.leaf_of:
+                out[self.leaf_of[node]] = int(members[0]) if len(members) else -1
+                return
+            left, right = self.kids[node]
+            if len(members) > 1:
+                pts = centres[members]
+                axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+                members = members[np.argsort(pts[:, axis], kind="stable")]
+            k = min(len(members), self.size[left])
+            place(left, members[:k]), place(right, members[k:])
+
+        place(self.root, np.arange(len(centres)))
+        return out
 
     def refit(self, bvh_aabb: np.ndarray, geom_pos: np.ndarray, geom_size: np.ndarray) -> None:
         """Set every node's (centre, half-size) box in ``bvh_aabb`` to bound its axis-aligned box geoms."""
@@ -273,22 +304,26 @@ class WallTree:
 def switch_pool(fields: dict[str, np.ndarray], index: WorldIndex, layout: Layout, active: np.ndarray) -> None:
     """Set one simulation of a pool world to a maze: ``fields`` are its writable ``POOL_GEOM_FIELDS`` (a row of
     ``Batch.expand``'s, or a model's own), ``layout`` the maze whose merged wall boxes (:func:`wall_boxes`) the
-    pool's first boxes become, ``active`` (P,) the pedestrian bodies in use. Off (the pool's other boxes, parked
-    pedestrians): no contacts, a group the LiDAR does not see, transparent; an unused box also sits inside the
-    first one, so it widens no bounding volume. The boxes' bounding volumes (their own and the body's tree)
-    are refitted, so MuJoCo's collision culling and ray casts stay exact."""
+    pool's boxes become (placed on the tree's leaves by :meth:`WallTree.assign`), ``active`` (P,) the pedestrian
+    bodies in use. Off (the pool's other boxes, parked pedestrians): no contacts, a group the LiDAR does not see,
+    transparent; an unused box is also parked small under the floor (``PARKED_BOX``). The boxes' bounding
+    volumes (their own and the body's tree) are refitted, so MuJoCo's collision culling and ray casts stay
+    exact."""
     boxes = wall_boxes(layout.walls)
     ids = index.wall_boxes
     if len(boxes) > len(ids):
         raise ValueError(f"maze {layout.name!r} needs {len(boxes)} wall boxes, more than the pool's {len(ids)}: "
                          "raise max_wall_boxes")
-    n, slots = len(boxes), np.arange(len(ids))
-    geometry = np.array([box_geometry(layout, b) for b in boxes]).reshape(n, 4)
-    fill = geometry[np.minimum(slots, n - 1)] if n else np.zeros((len(ids), 4))  # unused: inside the last box
-    used = slots < n
+    n, k = len(boxes), len(ids)
+    geometry = box_geometry(layout, np.array(boxes).reshape(n, 4))
+    holds = index.wall_tree.assign(geometry[:, :2])  # leaf geom -> box, or -1: subtrees stay compact
+    host = np.array([holds[int(g)] for g in ids])
+    used = host >= 0
+    fill = geometry[np.maximum(host, 0)] if n else np.zeros((k, 4))
     pos, size = fields["geom_pos"], fields["geom_size"]
-    pos[ids, :2] = fill[:, :2]
-    size[ids, :2] = np.where(used[:, None], fill[:, 2:], 0.01)
+    half = WALL_HEIGHT / 2
+    pos[ids] = np.where(used[:, None], np.column_stack([fill[:, :2], np.full(k, half)]), PARKED_BOX[0])
+    size[ids] = np.where(used[:, None], np.column_stack([fill[:, 2:], np.full(k, half)]), PARKED_BOX[1])
     fields["geom_aabb"][ids, 3:] = size[ids]
     fields["geom_rbound"][ids] = np.linalg.norm(size[ids], axis=1)
     index.wall_tree.refit(fields["bvh_aabb"], pos, size)
