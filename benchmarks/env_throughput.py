@@ -118,7 +118,7 @@ def bench_gym(layout: str, seconds: float) -> float:
     return calls / elapsed
 
 
-def bench_mazes(num_envs: int, seconds: float, rounds: int = 3, fixed_mazes: int = 4) -> None:
+def bench_mazes(num_envs: int, seconds: float, rounds: int = 3, fixed_mazes: int = 8) -> None:
     """A stream of mazes against fixed mazes, in one run, static and with 2 pedestrians, 100-macro episodes (so
     resets happen). Fixed: each of the stream's first ``fixed_mazes`` mazes compiled alone (merged wall boxes),
     the mean of their rates, since a maze's walls change what its physics costs (a single maze would be luck);
@@ -153,7 +153,7 @@ def bench_mazes(num_envs: int, seconds: float, rounds: int = 3, fixed_mazes: int
                 c0 = time.process_time()
                 rate[k].append(bench_env(env, seconds))
                 sim.profile = False
-                steps = rate[k][-1] * seconds  # macro-steps measured (the warm-up call aside)
+                steps = rate[k][-1] * seconds + num_envs  # macro-steps stepped, bench_env's warm-up call included
                 cpu[k].append((time.process_time() - c0) / steps)
                 physics[k].append((sim.timings["physics rollout"] + sim.timings["settle physics"]) / steps)
         mean = {k: (float(np.mean(rate[k])), 1e6 * float(np.mean(cpu[k])), 1e6 * float(np.mean(physics[k])))

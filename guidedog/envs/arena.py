@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from dm_control import composer
 
-from guidedog.envs.layout import Layout
+from guidedog.envs.layout import Layout, wall_boxes
 
 # Geom groups: LiDAR rays see OBSTACLE_GROUP only (walls, pedestrians), never the floor or the robot's own
 # geoms (robot.ROBOT_GEOM_GROUP).
@@ -14,33 +14,6 @@ OBSTACLE_GROUP = 1
 HIDDEN_GROUP = 3  # a pool's box that this simulation's maze leaves unused: no contacts, no rays
 WALL_HEIGHT = 0.5
 WALL_RGBA = (0.45, 0.45, 0.55, 1)
-
-
-def wall_boxes(walls: np.ndarray) -> list[tuple[int, int, int, int]]:
-    """Cover the wall cells with few axis-aligned boxes ``(row0, col0, rows, cols)``.
-
-    Greedy: extend each run of wall cells along its row, then down while the rows below match, so a maze of
-    hundreds of wall cells becomes a few dozen geoms (fewer collision pairs, faster ray casts).
-    """
-    todo = np.array(walls, dtype=bool)
-    boxes = []
-    n_rows, n_cols = todo.shape
-    for r in range(n_rows):
-        c = 0
-        while c < n_cols:
-            if not todo[r, c]:
-                c += 1
-                continue
-            c1 = c
-            while c1 + 1 < n_cols and todo[r, c1 + 1]:
-                c1 += 1
-            r1 = r
-            while r1 + 1 < n_rows and todo[r1 + 1, c : c1 + 1].all():
-                r1 += 1
-            todo[r : r1 + 1, c : c1 + 1] = False
-            boxes.append((r, c, r1 - r + 1, c1 - c + 1))
-            c = c1 + 1
-    return boxes
 
 
 def box_geometry(layout: Layout, boxes) -> np.ndarray:

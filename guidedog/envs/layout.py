@@ -56,6 +56,33 @@ class PedestrianRoute:
     speed: tuple[float, float]
 
 
+def wall_boxes(walls: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Cover the wall cells with few axis-aligned boxes ``(row0, col0, rows, cols)``.
+
+    Greedy: extend each run of wall cells along its row, then down while the rows below match, so a maze of
+    hundreds of wall cells becomes a few dozen geoms (fewer collision pairs, faster ray casts).
+    """
+    todo = np.array(walls, dtype=bool)
+    boxes = []
+    n_rows, n_cols = todo.shape
+    for r in range(n_rows):
+        c = 0
+        while c < n_cols:
+            if not todo[r, c]:
+                c += 1
+                continue
+            c1 = c
+            while c1 + 1 < n_cols and todo[r, c1 + 1]:
+                c1 += 1
+            r1 = r
+            while r1 + 1 < n_rows and todo[r1 + 1, c : c1 + 1].all():
+                r1 += 1
+            todo[r : r1 + 1, c : c1 + 1] = False
+            boxes.append((r, c, r1 - r + 1, c1 - c + 1))
+            c = c1 + 1
+    return boxes
+
+
 @dataclass(frozen=True, eq=False)
 class Layout:
     """A validated maze: the wall grid, start, goal, pedestrian routes and grid geometry."""
@@ -288,9 +315,12 @@ class Layout:
                         nxt[o] = nxt[o] | step if o in nxt else step
                 reach = nxt
             total, count = np.zeros((rows, cols, 2)), np.zeros((rows, cols))
-            grid = np.stack(np.indices(self.shape), axis=-1)
-            for offset, ok in reach.items():
-                total += ok[..., None] * self.cell_to_world(grid + np.array(offset))
+            # cell centres along each axis, k cells beyond the grid: cell_to_world's arithmetic, computed once
+            xs = (np.arange(-k, cols + k, dtype=float) + 0.5) * self.cell_size - self.size[0] / 2
+            ys = self.size[1] / 2 - (np.arange(-k, rows + k, dtype=float) + 0.5) * self.cell_size
+            for (dr, dc), ok in reach.items():
+                total[..., 0] += ok * xs[k + dc: k + dc + cols][None, :]
+                total[..., 1] += ok * ys[k + dr: k + dr + rows][:, None]
                 count += ok
             points = np.where(count[..., None] > 0, total / np.maximum(count, 1)[..., None], self.goal_xy)
             points.setflags(write=False)
@@ -325,6 +355,13 @@ class Layout:
         start = tuple(start) if start is not None else self.start
         goal = tuple(goal) if goal is not None else self.goal
         return self._a_star(start, goal)
+
+    def wall_boxes(self) -> list[tuple[int, int, int, int]]:
+        """:func:`wall_boxes` of this layout's walls, cached: a wall pool places them at every switch to it."""
+        cache = self.__dict__.setdefault("_wall_boxes", [])
+        if not cache:
+            cache.append(wall_boxes(self.walls))
+        return list(cache[0])
 
     def share_route(self, other: Layout) -> None:
         """Take ``other``'s cached A* route if it has one and the same walls, start and goal (so the same route)."""
