@@ -152,3 +152,35 @@ class ThesisReward:
 
 
 WORLD_OPTION_PREFIX = "thesis_"  # ThesisReward's fields as world options: thesis_collision, thesis_fall, ...
+
+
+HANDLER_EVENT_KEYS = ("handler_collision", "near_miss", "handler_at_goal")  # the handler's bool events (handler on)
+
+
+def detect_handler_events(counts: np.ndarray, gaps: np.ndarray, wall_gap: np.ndarray, harness: np.ndarray,
+                          handler_xy: np.ndarray, goal_xy: np.ndarray, *, length: float, radius: float,
+                          near_miss: float, arrival_margin: float, diverged: np.ndarray) -> dict[str, np.ndarray]:
+    """The handler's events and measures of one macro-step for a batch of worlds.
+
+    ``counts`` (B, T, S): its contact counts with walls and pedestrians at each of T physics steps (native
+    contact sensors); ``gaps`` (B, T, P): the surface gap to each pedestrian body at each physics step (distance
+    sensors, capped at their cutoff); ``wall_gap`` (B,): its centre's distance to the nearest wall at the macro's
+    end; ``harness`` (B,): the harness tendon's length at the end. Returns ``handler_collision`` (it touched a
+    wall or a pedestrian), ``near_miss`` (a pedestrian's body within ``near_miss`` metres of its body),
+    ``handler_clearance`` (the smallest gap to a pedestrian during the macro or to a wall at its end, m),
+    ``harness_tension`` (stretch beyond ``length``, m) and ``handler_at_goal`` (within ``length +
+    arrival_margin`` of the goal)."""
+    diverged = np.asarray(diverged, dtype=bool)
+    gaps = np.asarray(gaps, dtype=float)
+    pedestrian_gap = gaps.min(axis=(1, 2)) if gaps.shape[1] * gaps.shape[2] else np.full(len(diverged), np.inf)
+    clearance = np.minimum(pedestrian_gap, np.asarray(wall_gap, dtype=float) - radius)
+    tension = np.maximum(np.asarray(harness, dtype=float) - length, 0.0)
+    to_goal = np.linalg.norm(np.asarray(handler_xy, dtype=float) - np.asarray(goal_xy, dtype=float), axis=-1)
+    at_goal = to_goal < length + arrival_margin
+    return {
+        "handler_collision": obstacle_contact(counts) & ~diverged,
+        "near_miss": (pedestrian_gap < near_miss) & ~diverged,
+        "handler_at_goal": at_goal & ~diverged,
+        "handler_clearance": np.where(np.isfinite(clearance), clearance, 0.0),
+        "harness_tension": np.where(np.isfinite(tension), tension, 0.0),
+    }

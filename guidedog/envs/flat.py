@@ -29,6 +29,10 @@ OBSERVATION_MODES = {
     "map_free": ("goal_vector", "lidar", "velocity", "gyro", "upright", "collision"),
     "route_hint": ("route_hint", "goal_vector", "lidar", "velocity", "gyro", "upright", "collision"),
 }
+# What a policy reads of its handler (issue 16), appended to any mode's keys when the handler is on (so every
+# observation without one keeps its size): where the handler is and how it moves (the dog's frame), the harness
+# tension, and the "handler collided last step" bit.
+HANDLER_OBSERVATION_KEYS = ("handler_position", "handler_velocity", "harness_tension", "handler_collision")
 
 
 def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, float]:
@@ -39,7 +43,7 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
     ~0.3); gyro: rad/s; heading (cos, sin), upright and the bool collision bit are already in [-1, 1]. Keys
     outside the thesis's observation: accelerometer (m/s^2, gravity ~ 1 after scaling) and geodesic_distance
     (metres along the grid; privileged, it needs the maze's map); route_hint (a unit vector in the robot's frame,
-    from the maze's map).
+    from the maze's map); the handler's keys (metres, m/s, metres of stretch, bools: all of order 1).
     """
     if not max_range > 0:
         raise ValueError(f"max_range must be > 0, got {max_range}")
@@ -55,6 +59,12 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
         "accelerometer": 1 / 10.0,
         "geodesic_distance": 1 / 10.0,
         "route_hint": 1.0,
+        "handler_position": 1.0,
+        "handler_velocity": 1.0,
+        "harness_tension": 1.0,
+        "handler_collision": 1.0,
+        "handler_clearance": 1.0,
+        "near_miss": 1.0,
     }
 
 
@@ -99,5 +109,5 @@ def pack_observation(values: Mapping[str, np.ndarray], keys: Sequence[str], scal
     return np.concatenate(parts, axis=-1, dtype=np.float32)
 
 
-__all__ = ["DEFAULT_OBSERVATION_KEYS", "OBSERVATION_MODES", "observation_scales", "pack_observation",
-           "resolve_scales"]
+__all__ = ["DEFAULT_OBSERVATION_KEYS", "HANDLER_OBSERVATION_KEYS", "OBSERVATION_MODES", "observation_scales",
+           "pack_observation", "resolve_scales"]

@@ -34,9 +34,10 @@ from guidedog.envs.events import (
     upright_from_quat,
 )
 from guidedog.envs.gait import Macro
+from guidedog.envs.handler import HandlerFollower, handler_observation, place_handler, wall_distance
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig
-from guidedog.envs.pedestrians import BatchedRoutes
+from guidedog.envs.pedestrians import AGENT_RADIUS, PEDESTRIAN_RADIUS, BatchedRoutes
 from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading
 from guidedog.envs.world import LIDAR_GEOMGROUP, POOL_GEOM_FIELDS, MazeSource, World, WorldIndex, switch_pool
 
@@ -132,7 +133,8 @@ class BatchedSimulator:
         contacts, hidden from the LiDAR and transparent. A maze with more pedestrians than the pool is an error.
 
         ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`): the same world with the walker
-        swapped."""
+        swapped. ``handler=True`` (and the other ``handler_*`` options, :class:`~guidedog.envs.handler.HandlerConfig`):
+        the handler follows each dog on its harness, as in :class:`~guidedog.envs.task.Navigate`."""
         if not (isinstance(num_envs, int | np.integer) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if not (isinstance(layout_every, int | np.integer) and layout_every >= 1):
@@ -159,7 +161,7 @@ class BatchedSimulator:
         self.body = make_body(body, self.gait)
         pool = self.mazes is not None
         self.world = World(self.layout, self.gait, wall_pool=pool, body=self.body,
-                           pedestrians=self.mazes.max_pedestrians if pool else None)
+                           pedestrians=self.mazes.max_pedestrians if pool else None, handler=configs["handler"])
         self.model = self.world.compile()
         self.index = WorldIndex.from_world(self.world, self.model)
         # the controller's routes: the one layout's, or per sub-env over the pool of bodies
@@ -192,6 +194,8 @@ class BatchedSimulator:
         self._body_noise = np.zeros((n, self.events_cfg.time_limit if self.body.noisy else 1, 3))
         self._base_friction = self.model.geom_friction.copy()
         self._control = np.zeros((n, self.steps_per_macro, self.model.nu))
+        self.handler_cfg = self.world.handler_cfg
+        self.follower = HandlerFollower(self.handler_cfg, n, self.gait.macro_duration) if self.handler_cfg.on else None
         self._obs: dict[str, np.ndarray] = {}
         self.profile = False  # when True, seconds per part of step() accumulate in self.timings
         self.timings: dict[str, float] = defaultdict(float)
@@ -273,6 +277,7 @@ class BatchedSimulator:
                 friction[i] = self._base_friction * [self.rngs[i].uniform(*self.randomisation.friction), 1, 1]
             if self.body.noisy:
                 self._body_noise[i] = self.rngs[i].standard_normal(self._body_noise.shape[1:])
+            self._place_handler(i)
         self._ctrl[ids] = 0.0
         settle = np.zeros((len(ids), self.steps_per_macro, self.model.nu))
         settle[:, :, idx.robot_ctrl] = self.body.wait_controls()
@@ -280,8 +285,28 @@ class BatchedSimulator:
             self.batch.rollout(self.steps_per_macro, control=settle, record=(), ids=ids)
         self.steps[ids] = 0
         self.previous_action[ids] = Macro.WAIT
+        self._reset_follower(ids)
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))
         return self.observation()
+
+    def _place_handler(self, i: int) -> None:
+        """Sub-env ``i``'s handler on its side of the dog where it fits, still (no random draw)."""
+        if self.follower is None:
+            return
+        idx = self.index
+        xy, quat = self.body.pose(self._qpos[i : i + 1, idx.robot_qpos])
+        layout = self.episode_layouts[i].layout
+        walls = layout.walls
+        peds = self._qpos[i, idx.ped_qpos][np.arange(self.routes.count) < len(layout.pedestrians)]
+        self._qpos[i, idx.handler.qpos] = place_handler(
+            xy[0], float(heading_from_quat(quat)[0]), self.handler_cfg,
+            lambda points: wall_distance(points, walls, layout.size, layout.cell_size), peds, PEDESTRIAN_RADIUS)
+        self._qvel[i, idx.handler.qvel] = 0.0
+
+    def _reset_follower(self, ids: np.ndarray) -> None:
+        if self.follower is not None:
+            h = self.index.handler
+            self.follower.reset(ids, self._qpos[ids][:, self.index.robot_qpos][:, :2], self._qpos[ids][:, h.qpos])
 
     def _episode_layout(self, maze: Layout, goal: tuple[int, int]) -> EpisodeLayout:
         """``maze`` with ``goal`` as its goal (cached, least recently used out): its distance map, A* route and
@@ -376,6 +401,9 @@ class BatchedSimulator:
         pose = self.body.standing_qpos(xy, yaw, self.world.robot.standing_height)
         self._qpos[np.ix_(ids, np.arange(self.index.robot_qpos.start, self.index.robot_qpos.stop))] = pose
         self._qvel[np.ix_(ids, np.arange(self.index.robot_qvel.start, self.index.robot_qvel.stop))] = 0.0
+        for i in ids:  # the handler moves with its dog
+            self._place_handler(i)
+        self._reset_follower(ids)
 
     # ------------------------------------------------------------------ step
     def step(self, actions) -> dict[str, np.ndarray]:
@@ -398,18 +426,26 @@ class BatchedSimulator:
         if velocity is not None:
             self._qvel[:, idx.robot_qvel] = velocity
         self.previous_action[:] = actions
+        agents = {}
+        if self.follower is not None:
+            h = idx.handler
+            xy, quat = self.body.pose(self._qpos[:, idx.robot_qpos])
+            control[:, :, h.ctrl] = self.follower.commands(xy, heading_from_quat(quat), self._qpos[:, h.qpos])[:, None]
+            agents = {"agents": self._qpos[:, h.qpos][:, None], "agent_radius": np.array(
+                [AGENT_RADIUS, self.handler_cfg.handler_radius])}  # pedestrians give way to the handler too
         if self.routes.count:
             positions = self._qpos[:, idx.ped_qpos]
             vel, self.ped_targets = self.routes.commands(positions, self.ped_targets, self.ped_speeds,
                                                          self.gait.macro_duration,
-                                                         self._qpos[:, idx.robot_qpos][:, :2], crowd=self.crowd)
+                                                         self._qpos[:, idx.robot_qpos][:, :2], crowd=self.crowd,
+                                                         **agents)
             control[:, :, idx.ped_ctrl.reshape(-1)] = vel.reshape(self.num_envs, 1, -1)
         time_before = self._time.copy()
         with self._timed("physics rollout"):
             record = self.batch.rollout(self.steps_per_macro, control=control, record=("sensordata",))
         self.steps += 1
         self._observe(np.arange(self.num_envs), obstacle_contact(record["sensordata"][:, :, idx.contact_rows]),
-                      diverged=self._diverged(time_before))
+                      diverged=self._diverged(time_before), record=record["sensordata"])
         return self.observation()
 
     def _diverged(self, time_before: np.ndarray) -> np.ndarray:
@@ -422,7 +458,9 @@ class BatchedSimulator:
         return ~finite | fast | ~np.isclose(self._time - time_before, duration, rtol=0, atol=duration * 1e-6)
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, ids: np.ndarray, collided: np.ndarray, diverged: np.ndarray | None = None) -> None:
+    def _observe(self, ids: np.ndarray, collided: np.ndarray, diverged: np.ndarray | None = None,
+                 record: np.ndarray | None = None) -> None:
+        """``record``: the macro's sensordata at every physics step (None at a reset)."""
         idx = self.index
         with self._timed("forward"):
             self.batch.forward(ids)
@@ -459,6 +497,8 @@ class BatchedSimulator:
             "truncated": events["truncated"][:, None],
             "reward": self.reward_fn(events, geodesic, self._start_geodesic[ids])[:, None],
         }
+        if self.follower is not None:
+            values.update(self._handler_values(ids, xy, heading, goal_xy, events["diverged"], sd, record))
         broken = events["diverged"]
         if broken.any():  # what a broken simulation shows must not poison a learner: finite numbers, episode over
             for k, v in values.items():
@@ -468,6 +508,18 @@ class BatchedSimulator:
             self._obs = {k: np.zeros((self.num_envs, *v.shape[1:]), dtype=v.dtype) for k, v in values.items()}
         for k, v in values.items():
             self._obs[k][ids] = v
+
+    def _handler_values(self, ids, xy, heading, goal_xy, diverged, sd, record) -> dict[str, np.ndarray]:
+        """The handler's keys (:func:`~guidedog.envs.handler.handler_observation`) of sub-envs ``ids``."""
+        h = self.index.handler
+        if record is None:  # a reset: no contacts yet, the gaps as they stand
+            counts, gaps = np.zeros((len(ids), 1, len(h.contact_rows))), sd[:, None, h.gap_rows]
+        else:
+            counts, gaps = record[ids][:, :, h.contact_rows], record[ids][:, :, h.gap_rows]
+        handler_xy = self._qpos[ids][:, h.qpos]
+        wall_gap = wall_distance(handler_xy, self.routes.walls, self.layout.size, self.layout.cell_size, world=ids)
+        return handler_observation(self.follower, ids, xy, heading, handler_xy, self._qvel[ids][:, h.qvel], counts,
+                                   gaps, sd[:, h.harness_row], wall_gap, goal_xy, diverged)
 
     def _per_goal(self, ids: np.ndarray, method: str, *arrays, **kwargs) -> np.ndarray:
         """``Layout.<method>(*arrays, **kwargs)`` of each sub-env's own episode layout, for the rows ``arrays``
@@ -536,6 +588,8 @@ class BatchedSimulator:
             "episodes_on_layout": self.episodes_on_layout.copy(),
             "previous_action": self.previous_action.copy(), "body_noise": self._body_noise.copy(),
         }
+        if self.follower is not None:
+            state["handler"] = self.follower.get_state()
         if self.randomisation.friction is not None:
             state["friction"] = self.batch.expand("geom_friction").copy()
         return state
@@ -565,6 +619,8 @@ class BatchedSimulator:
             self.previous_action[:], self._body_noise[...] = state["previous_action"], state["body_noise"]
         if "episodes_on_layout" in state:
             self.episodes_on_layout[:] = state["episodes_on_layout"]
+        if self.follower is not None:
+            self.follower.set_state(state["handler"])
         for i, goal in enumerate(state.get("goals", [])):
             self.episode_layouts[i] = self._episode_layout(self.episode_layouts[i].maze, goal)
             self._goal_xy[i] = self.episode_layouts[i].layout.goal_xy
@@ -586,6 +642,11 @@ class BatchedSimulator:
     def pedestrian_positions(self) -> np.ndarray:
         """(N, P, 2) metres: every pedestrian body's position, the parked ones of a pool included."""
         return self._qpos[:, self.index.ped_qpos].copy()
+
+    @property
+    def handler_positions(self) -> np.ndarray | None:
+        """(N, 2) metres: every handler's position (None without the handler)."""
+        return None if self.follower is None else self._qpos[:, self.index.handler.qpos].copy()
 
     @property
     def pedestrian_active(self) -> np.ndarray:

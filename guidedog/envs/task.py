@@ -29,9 +29,17 @@ from guidedog.envs.events import (
     upright_from_quat,
 )
 from guidedog.envs.gait import GaitConfig, Macro
+from guidedog.envs.handler import (
+    HANDLER_SHAPES,
+    HandlerConfig,
+    HandlerFollower,
+    handler_observation,
+    place_handler,
+    wall_distance,
+)
 from guidedog.envs.layout import Layout, RouteHintConfig, resolve_layout
 from guidedog.envs.lidar import LidarConfig, cast_lidar
-from guidedog.envs.pedestrians import BatchedRoutes, CrowdConfig
+from guidedog.envs.pedestrians import AGENT_RADIUS, PEDESTRIAN_RADIUS, BatchedRoutes, CrowdConfig
 from guidedog.envs.world import MazeSource, World, WorldIndex
 
 SETTLE_MACROS = 1  # wait macros played at reset so the first decision starts from a settled stance
@@ -53,6 +61,9 @@ class Navigate(composer.Task):
     bodies (:class:`~guidedog.envs.world.MazeSource`), switched at each episode's start (the model fields of
     :func:`~guidedog.envs.world.switch_pool`), as the batched simulator does per simulation; ``layout`` is
     then ignored.
+
+    ``handler``: a :class:`~guidedog.envs.handler.HandlerConfig`; with ``handler=True`` the handler walks behind
+    the dog on the harness, pedestrians give way to it too, and the observation gains its keys.
     """
 
     def __init__(
@@ -70,6 +81,7 @@ class Navigate(composer.Task):
         layouts: Sequence[str | Layout] | Iterator[Layout] | None = None,
         layout_every: int = 1,
         max_pedestrians: int | None = None,
+        handler: HandlerConfig | None = None,
     ):
         if layouts is None and max_pedestrians is not None:
             raise ValueError("max_pedestrians sizes the pedestrian pool of per-episode mazes: give layouts= too")
@@ -80,7 +92,8 @@ class Navigate(composer.Task):
             layout = self._mazes.first
         self._layout_every, self._episodes_on_layout = int(layout_every), -1
         self._world = World(layout, gait, body=body, wall_pool=self._mazes is not None,
-                            pedestrians=None if self._mazes is None else self._mazes.max_pedestrians)
+                            pedestrians=None if self._mazes is None else self._mazes.max_pedestrians,
+                            handler=handler)
         self._routes = self._world.routes if self._mazes is None else \
             BatchedRoutes(layout, 1, len(self._world.pedestrians))
         self._body = self._world.body
@@ -102,6 +115,10 @@ class Navigate(composer.Task):
         self._previous = np.array([int(Macro.WAIT)])
         self._noise = np.zeros((self._events_cfg.time_limit if self._body.noisy else 1, 3))
         self._controls = np.zeros((self._steps_per_macro, 0))
+        self._handler_cfg = self._world.handler_cfg
+        self._follower = HandlerFollower(self._handler_cfg, 1, self._gait.macro_duration) if self._handler_cfg.on \
+            else None
+        self._handler_counts = self._handler_gaps = np.zeros((self._steps_per_macro, 0))
         self._build_observables(camera, camera_size)
 
     # ------------------------------------------------------------------ composition
@@ -141,6 +158,7 @@ class Navigate(composer.Task):
             "accelerometer": (3,), "upright": (1,), "velocity": (3,), "goal_vector": (2,), "route_hint": (2,),
             "touch": (4,),
             **{key: (1,) for key in EVENT_KEYS},
+            **({key: (size,) for key, size in HANDLER_SHAPES.items()} if self._follower is not None else {}),
         }
         self._obs = {key: np.zeros(shape) for key, shape in self._obs_keys.items()}  # specs before a reset
         self._task_observables = {}
@@ -175,8 +193,10 @@ class Navigate(composer.Task):
             data.ctrl[idx.ped_ctrl] = 0.0
         if self._body.noisy:
             self._noise = random_state.standard_normal(self._noise.shape)
+        self._place_handler(physics)
         self._previous[:] = Macro.WAIT
         self._settle(physics)
+        self._reset_follower(physics)
         self._compute_observation(physics.model.ptr, data, collided=np.zeros(1, bool))
 
     def _switch_maze(self, physics, random_state):
@@ -201,8 +221,10 @@ class Navigate(composer.Task):
         self._ensure_index(physics)
         quat = yaw_quat(self._start_yaw if yaw is None else yaw) if quat is None else np.asarray(quat, float)
         self._set_robot_pose(physics, xy, quat)
+        self._place_handler(physics)
         if settle:
             self._settle(physics)
+        self._reset_follower(physics)
         self._compute_observation(physics.model.ptr, physics.data.ptr, collided=np.zeros(1, bool))
 
     def _ensure_index(self, physics) -> WorldIndex:
@@ -222,6 +244,28 @@ class Navigate(composer.Task):
                                                                  self._world.robot.standing_height)
         data.qvel[idx.robot_qvel] = 0.0
 
+    def _place_handler(self, physics):
+        """The handler on its side of the dog where it fits (:func:`~guidedog.envs.handler.place_handler`), still."""
+        if self._follower is None:
+            return
+        idx, data = self._index, physics.data.ptr
+        xy, quat = self._body.pose(data.qpos[idx.robot_qpos][None])
+        active = np.arange(self._routes.count) < len(self._layout.pedestrians)
+        walls = self._layout.walls
+        data.qpos[idx.handler.qpos] = place_handler(
+            xy[0], float(heading_from_quat(quat)[0]), self._handler_cfg,
+            lambda points: wall_distance(points, walls, self._layout.size, self._layout.cell_size),
+            data.qpos[idx.ped_qpos][active],
+            PEDESTRIAN_RADIUS)
+        data.qvel[idx.handler.qvel] = 0.0
+        data.ctrl[idx.handler.ctrl] = 0.0
+
+    def _reset_follower(self, physics):
+        if self._follower is not None:
+            idx, data = self._index, physics.data.ptr
+            self._follower.reset(np.zeros(1, np.int64), data.qpos[idx.robot_qpos][None, :2],
+                                 data.qpos[idx.handler.qpos][None])
+
     def _settle(self, physics):
         """Wait macros outside composer's substep loop, so the first decision starts from a settled stance."""
         idx, model, data = self._index, physics.model.ptr, physics.data.ptr
@@ -237,8 +281,12 @@ class Navigate(composer.Task):
             return
         pos = data.qpos[idx.ped_qpos][None]
         robot_xy = data.qpos[idx.robot_qpos][None, :2]
+        agents = {} if idx.handler is None else {  # they give way to the handler too
+            "agents": data.qpos[idx.handler.qpos][None, None],
+            "agent_radius": np.array([AGENT_RADIUS, self._handler_cfg.handler_radius])}
         vel, self._ped_targets = self._routes.commands(pos, self._ped_targets, self._ped_speeds,
-                                                       self._gait.macro_duration, robot_xy, crowd=self._crowd)
+                                                       self._gait.macro_duration, robot_xy, crowd=self._crowd,
+                                                       **agents)
         data.ctrl[idx.ped_ctrl] = vel[0]
 
     def before_step(self, physics, action, random_state):
@@ -256,6 +304,12 @@ class Navigate(composer.Task):
         if velocity is not None:
             data.qvel[idx.robot_qvel] = velocity[0]
         self._previous[:] = action
+        if self._follower is not None:
+            xy, quat = self._body.pose(data.qpos[idx.robot_qpos][None])
+            data.ctrl[idx.handler.ctrl] = self._follower.commands(xy, heading_from_quat(quat),
+                                                                  data.qpos[idx.handler.qpos][None])[0]
+            self._handler_counts = np.zeros((self._steps_per_macro, len(idx.handler.contact_rows)))
+            self._handler_gaps = np.zeros((self._steps_per_macro, len(idx.handler.gap_rows)))
         self._pedestrian_commands(data)
 
     def before_substep(self, physics, action, random_state):
@@ -265,14 +319,18 @@ class Navigate(composer.Task):
         idx = self._index
         sd = physics.data.ptr.sensordata
         self._contacts[self._substep] = sd[idx.contact_rows]
+        if idx.handler is not None:
+            self._handler_counts[self._substep] = sd[idx.handler.contact_rows]
+            self._handler_gaps[self._substep] = sd[idx.handler.gap_rows]
         self._substep += 1
 
     def after_step(self, physics, random_state):
         self._steps += 1
         collided = obstacle_contact(self._contacts[None])
-        self._compute_observation(physics.model.ptr, physics.data.ptr, collided)
+        self._compute_observation(physics.model.ptr, physics.data.ptr, collided, self._handler_counts[None],
+                                  self._handler_gaps[None])
 
-    def _compute_observation(self, model, data, collided):
+    def _compute_observation(self, model, data, collided, handler_counts=None, handler_gaps=None):
         """Observation and events from the state at the end of a macro (shared maths, batch of one)."""
         idx = self._index
         mujoco.mj_forward(model, data)
@@ -299,7 +357,23 @@ class Navigate(composer.Task):
             "touch": np.concatenate([sd[idx.sensor[s.full_identifier]] for s in robot.touch_sensors]),
             **{k: events[k].astype(float) for k in EVENT_KEYS},
         }
+        if self._follower is not None:
+            self._obs.update(self._handler_values(data, xy, heading, events, handler_counts, handler_gaps))
         self._reward = float(self._reward_fn(events, self._layout.geodesic_distance(xy), self._start_geodesic)[0])
+
+    def _handler_values(self, data, xy, heading, events, counts, gaps) -> dict[str, np.ndarray]:
+        """The handler's keys (:func:`~guidedog.envs.handler.handler_observation`), batch of one, floats."""
+        h = self._index.handler
+        sd = data.sensordata
+        if counts is None:  # a reset: no contacts yet, the gaps as they stand
+            counts, gaps = np.zeros((1, 1, len(h.contact_rows))), sd[h.gap_rows][None, None]
+        handler_xy = data.qpos[h.qpos][None].copy()
+        values = handler_observation(
+            self._follower, np.zeros(1, np.int64), xy, heading, handler_xy, data.qvel[h.qvel][None].copy(), counts,
+            gaps, sd[h.harness_row][None],
+            wall_distance(handler_xy, self._layout.walls, self._layout.size, self._layout.cell_size),
+            np.asarray(self._layout.goal_xy)[None], events["diverged"])
+        return {k: v[0].astype(float) for k, v in values.items()}
 
     # ------------------------------------------------------------------ outcome
     @property
@@ -318,7 +392,7 @@ class Navigate(composer.Task):
 
 
 _OPTION_GROUPS = {"gait": GaitConfig, "events": EventConfig, "lidar": LidarConfig, "reward": ThesisReward,
-                  "crowd": CrowdConfig, "hint": RouteHintConfig}
+                  "crowd": CrowdConfig, "hint": RouteHintConfig, "handler": HandlerConfig}
 # world option name -> (config class, field); the thesis reward's fields carry a prefix (thesis_collision, ...)
 _TASK_OPTIONS = {(WORLD_OPTION_PREFIX if cls is ThesisReward else "") + f.name: (cls, f.name)
                  for cls in _OPTION_GROUPS.values() for f in dataclasses.fields(cls)}
@@ -351,7 +425,8 @@ def load(layout: str | Layout = "simple", seed: int | None = 0, body: str = "qua
     ``layout``: a built-in name, a path, map text or a :class:`Layout`. ``seed`` fixes the pedestrians' speeds
     and phases. ``options`` are fields of :class:`GaitConfig`, :class:`EventConfig`, :class:`LidarConfig`,
     :class:`CrowdConfig` and :class:`ThesisReward` (its fields prefixed ``thesis_``), e.g. ``time_limit=300``,
-    ``num_beams=64``, ``thesis_goal=50``, plus ``camera=True`` for the egocentric camera observation.
+    ``num_beams=64``, ``thesis_goal=50``, plus ``camera=True`` for the egocentric camera observation, and the
+    handler's (:class:`~guidedog.envs.handler.HandlerConfig`: ``handler=True``, ``handler_length=0.7``, ...).
     ``body``: "quadruped" (default) or "fast" (:mod:`guidedog.envs.bodies`). ``layouts``, ``layout_every``,
     ``max_pedestrians``: a new maze every ``layout_every`` episodes from a list (drawn with the seeded random
     state) or an iterator, wall pool and pedestrian pool switched in this one model (:class:`Navigate`); with

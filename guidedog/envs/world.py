@@ -17,6 +17,7 @@ from dm_control import mjcf
 from guidedog.envs.arena import HIDDEN_GROUP, OBSTACLE_GROUP, MazeArena
 from guidedog.envs.bodies import FastBodyDriver, QuadrupedBody, make_body
 from guidedog.envs.gait import GaitConfig
+from guidedog.envs.handler import GAP_CUTOFF, Handler, HandlerConfig
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.pedestrians import Pedestrian, PedestrianRoutes
 
@@ -30,10 +31,13 @@ class World:
     """
 
     def __init__(self, layout: Layout, gait: GaitConfig | None = None, wall_pool: bool = False,
-                 body: str | QuadrupedBody | FastBodyDriver = "quadruped", pedestrians: int | None = None):
+                 body: str | QuadrupedBody | FastBodyDriver = "quadruped", pedestrians: int | None = None,
+                 handler: HandlerConfig | None = None):
         """``body``: "quadruped" (default), "fast", or a body object of :mod:`guidedog.envs.bodies`.
         ``pedestrians``: how many pedestrian bodies the world holds (default: the layout's pedestrians), a pool
-        for worlds that switch layouts; those beyond a layout's own are parked by whoever switches them."""
+        for worlds that switch layouts; those beyond a layout's own are parked by whoever switches them.
+        ``handler``: with ``handler=True``, the handler (:mod:`guidedog.envs.handler`) joins the world, after
+        everything else (so every other address in the model stays where it was); off, nothing of it is built."""
         self.layout = layout
         self.gait = gait or GaitConfig()
         self.wall_pool = wall_pool
@@ -62,6 +66,32 @@ class World:
             sensors.add("contact", name=f"robot_{label}", subtree1=self.robot.root_body, data="found", **target)
             for label, target in targets.items()
         ]
+        self.handler_cfg = handler or HandlerConfig()
+        self.handler = self._add_handler(targets) if self.handler_cfg.on else None
+
+    def _add_handler(self, targets: dict) -> Handler:
+        """The handler entity, the harness tendon (a dead-band spring: slack up to the harness length), no contacts
+        between it and the dog, and its sensors: contacts with walls and with the crowd, the harness length, and
+        the surface gap to each pedestrian body."""
+        cfg, model = self.handler_cfg, self.arena.mjcf_model
+        handler = Handler(radius=cfg.handler_radius, harness_height=self.robot.standing_height)
+        self.arena.attach(handler)
+        for body in [self.robot.root_body, *self.robot.root_body.find_all("body")]:
+            model.contact.add("exclude", body1=body, body2=handler.root_body)
+        harness = model.tendon.add("spatial", name="harness", stiffness=cfg.handler_stiffness,
+                                   springlength=(0.0, cfg.handler_length), width=0.01, rgba=(0.9, 0.8, 0.1, 1))
+        harness.add("site", site=self.robot.imu_site)
+        harness.add("site", site=handler.harness_site)
+        sensors = model.sensor
+        self.handler_contact_sensors = [
+            sensors.add("contact", name=f"handler_{label}", subtree1=handler.root_body, data="found", **target)
+            for label, target in targets.items()
+        ]
+        self.harness_sensor = sensors.add("tendonpos", name="harness_length", tendon=harness)
+        self.handler_gap_sensors = [sensors.add("distance", name=f"handler_gap_{i}", geom1=handler.geom,
+                                                geom2=ped.geom, cutoff=GAP_CUTOFF)
+                                    for i, ped in enumerate(self.pedestrians)]
+        return handler
 
     @property
     def mjcf_model(self) -> mjcf.RootElement:
@@ -100,6 +130,7 @@ class WorldIndex:
     wall_cells: np.ndarray | None = None  # (rows, cols) geom ids of a wall pool's per-cell boxes, else None
     ped_geoms: np.ndarray | None = None  # (P,) geom ids of the pedestrians' bodies
     marker_sites: np.ndarray | None = None  # site ids of the goal and start markers
+    handler: HandlerIndex | None = None  # the handler's addresses (a world with the handler only)
 
     @classmethod
     def from_world(cls, world: World, model: mujoco.MjModel) -> WorldIndex:
@@ -146,6 +177,31 @@ class WorldIndex:
             ped_geoms=np.array([_id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in physics_names.ped_geoms],
                                dtype=np.int64),
             marker_sites=np.array([_id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in ("goal", "start")]),
+            handler=HandlerIndex.from_world(world, model, sensor) if world.handler is not None else None,
+        )
+
+
+@dataclass
+class HandlerIndex:
+    """Where the handler lives in a compiled world model."""
+
+    qpos: np.ndarray  # (2,) qpos addresses of its x, y slide joints
+    qvel: np.ndarray  # (2,)
+    ctrl: np.ndarray  # (2,) actuator ids
+    contact_rows: np.ndarray  # sensordata rows of its contact counts with the walls and the crowd
+    harness_row: int  # sensordata row of the harness tendon's length
+    gap_rows: np.ndarray  # (P,) sensordata rows of its surface gap to each pedestrian body
+
+    @classmethod
+    def from_world(cls, world: World, model: mujoco.MjModel, sensor: dict) -> HandlerIndex:
+        handler = world.handler
+        joints = np.array([_id(model, mujoco.mjtObj.mjOBJ_JOINT, j.full_identifier) for j in handler.joints])
+        return cls(
+            qpos=model.jnt_qposadr[joints], qvel=model.jnt_dofadr[joints],
+            ctrl=np.array([_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a.full_identifier) for a in handler.actuators]),
+            contact_rows=np.array([sensor[s.full_identifier].start for s in world.handler_contact_sensors]),
+            harness_row=sensor[world.harness_sensor.full_identifier].start,
+            gap_rows=np.array([sensor[s.full_identifier].start for s in world.handler_gap_sensors], dtype=np.int64),
         )
 
 
