@@ -1,7 +1,7 @@
 """The ``guidedog`` command: train, evaluate, render, study, bench, mazes.
 
     guidedog train ALGO [key=value ...]                 # as a recipe; `guidedog train ppo --help` lists the keys
-    guidedog eval RUN_DIR [checkpoint=last|best] [episodes=100] [layout=NAME|FILE] [seed=N]
+    guidedog eval RUN_DIR [checkpoint=last|best] [episodes=100] [layout=NAME|FILE] [seed=N] [handler=on]
     guidedog render RUN_DIR [out=episode.mp4] [checkpoint=last|best] [layout=NAME|FILE] [seed=N]
     guidedog study [key=value ...]                      # as recipes/compare.py
     guidedog bench NAME [args ...]                      # benchmarks/NAME.py of a source checkout
@@ -35,6 +35,8 @@ class EvalConfig(Validated):
     num_envs: int = option(25, "robots evaluated at once", minimum=1)
     body: str = option("", "the walker evaluated: quadruped | fast (default: the run's own)",
                        choices=("", "quadruped", "fast"))
+    handler: str = option("", "on: the handler walks behind the dog (a policy trained without one keeps its "
+                              "observation; docs/handler.md) | off | empty: the run's own", choices=("", "on", "off"))
 
 
 @dataclass
@@ -44,6 +46,8 @@ class RenderConfig(Validated):
     layout: str = option("", "built-in layout name or text-map file (default: the run's own)")
     seed: int = option(-1, "env seed (-1: the run's seed + 20000)")
     size: int = option(320, "frame width and height in pixels", minimum=16)
+    handler: str = option("", "on: the handler walks behind the dog | off | empty: the run's own",
+                          choices=("", "on", "off"))
 
 
 def _parse(defaults, argv: list[str]):
@@ -80,17 +84,25 @@ def cmd_eval(argv: list[str]) -> None:
         _parse(EvalConfig(), argv)
     run_dir, rest = _run_dir(argv, "eval")
     cfg = _parse(EvalConfig(), rest)
+    handler = {"": None, "on": True, "off": False}[cfg.handler]
     if cfg.layout in HELDOUT_SETS:  # one episode on each of its mazes (episodes: how many mazes)
         r = evaluate_set(run_dir, cfg.layout, cfg.checkpoint, cfg.episodes, None if cfg.seed < 0 else cfg.seed,
-                         cfg.body or None)
+                         cfg.body or None, handler)
     else:
         r = evaluate_run(run_dir, cfg.checkpoint, cfg.episodes, cfg.layout or None,
-                         None if cfg.seed < 0 else cfg.seed, cfg.num_envs, cfg.body or None)
+                         None if cfg.seed < 0 else cfg.seed, cfg.num_envs, cfg.body or None, handler)
     rows = [("run", r["run_dir"]), ("algorithm", r["algorithm"]), ("trained on", r["trained_on"]),
-            ("evaluated on", f"{r['layout']} ({r['body']})"),
+            ("evaluated on", f"{r['layout']} ({r['body']}{', handler' if r.get('handler') else ''})"),
             ("checkpoint", f"{r['checkpoint']} ({r['frames']} frames)"),
             ("episodes", r["episodes"]), ("success", f"{r['success_rate']:.1%}"),
-            ("collision-free success", f"{r['collision_free_success_rate']:.1%}"), ("SPL", f"{r['spl']:.3f}"),
+            ("collision-free success", f"{r['collision_free_success_rate']:.1%}"),
+            *([("team success", f"{r['team_success_rate']:.1%}"),
+               ("handler collisions / episode", f"{r['handler_collisions']:.2f}"),
+               ("near misses / episode", f"{r['near_misses']:.2f}"),
+               ("handler min clearance", f"{r['handler_min_clearance']:.3f} m"),
+               ("handler smoothness", f"{r['handler_smoothness']:.2f} rad/m"),
+               ("peak tension", f"{r['peak_tension']:.3f} m")] if "team_success_rate" in r else []),
+            ("SPL", f"{r['spl']:.3f}"),
             ("collisions / episode", f"{r['collisions']:.2f}"), ("falls / episode", f"{r['fell']:.2f}"),
             ("steps / episode", f"{r['steps']:.1f}"), ("median steps to goal", f"{r['median_steps_to_goal']:.0f}"),
             ("json", r["json"])]
@@ -108,7 +120,8 @@ def cmd_render(argv: list[str]) -> None:
     cfg = _parse(RenderConfig(), rest)
     if Path(cfg.out).suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"out must end in .mp4 or .gif, got {cfg.out!r}")
-    run = load_run(run_dir, cfg.checkpoint, cfg.layout or None, None if cfg.seed < 0 else cfg.seed)
+    run = load_run(run_dir, cfg.checkpoint, cfg.layout or None, None if cfg.seed < 0 else cfg.seed,
+                   handler={"": None, "on": True, "off": False}[cfg.handler])
     try:
         _, frames, events = greedy_episode(run.env, run.parts.greedy, run.cfg.time_limit, render=True,
                                            size=cfg.size, every=1)

@@ -14,6 +14,7 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 import guidedog.envs as ge
 from guidedog.envs import EVENT_KEYS, FlatObservation, Layout, Macro, ResetDistribution, make_env
+from guidedog.envs.handler import HANDLER_KEYS
 
 CORRIDOR = """
 ##########
@@ -80,9 +81,10 @@ def test_flat_observation_is_bit_identical_to_what_the_env_packed_before():
         np.testing.assert_array_equal(obs, _old_flat_observation(gym_env.sim.observation(), 4.0)[0])
 
 
-def test_n1_reproduces_the_dm_control_task_step_for_step():
-    env = ge.load("dynamic", seed=5)
-    benv = make_env("dynamic", num_envs=1, seed=5)
+@pytest.mark.parametrize("options", [{}, {"handler": True}], ids=["today", "handler"])
+def test_n1_reproduces_the_dm_control_task_step_for_step(options):
+    env = ge.load("dynamic", seed=5, **options)
+    benv = make_env("dynamic", num_envs=1, seed=5, **options)
     ts, td = env.reset(), benv.reset()
     assert np.allclose(ts.observation["gps"], td["gps"][0].numpy(), atol=1e-6)
     actions = np.random.default_rng(1).integers(0, len(Macro), size=40)
@@ -94,6 +96,8 @@ def test_n1_reproduces_the_dm_control_task_step_for_step():
         assert np.array_equal(ts.observation["lidar"], obs["lidar"][0])
         for key in EVENT_KEYS:
             assert ts.observation[key][0] == obs[key][0, 0], key
+        for key in HANDLER_KEYS if options else ():  # the handler's keys, bit for bit
+            assert np.array_equal(ts.observation[key], obs[key][0].astype(float)), key
         assert ts.reward == pytest.approx(obs["reward"][0, 0])
         assert np.array_equal(env.physics.data.ptr.qpos[env.task._index.ped_qpos], sim.pedestrian_positions[0])
         if ts.last():

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from guidedog.config import ConfigError, RunConfig, option
 from guidedog.envs.bodies import BODIES
-from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, OBSERVATION_MODES, resolve_scales
+from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, HANDLER_OBSERVATION_KEYS, OBSERVATION_MODES, resolve_scales
+from guidedog.envs.handler import HANDLER_SIDES, HandlerConfig
 from guidedog.envs.pedestrians import AVOIDANCE_MODES
 from guidedog.envs.transforms import (
     EpisodeStatistics,
     FlatObservation,
     GridDiscretisation,
     GuideDogReward,
+    HandlerReward,
     ProgressReward,
 )
+
+_HANDLER = HandlerConfig()  # the handler's defaults, the world's own
 
 
 @dataclass
@@ -57,32 +62,81 @@ class NavigationConfig(RunConfig):
                                     "moved per macro as the quadruped's macros move it, ~50x the experience per "
                                     "second; evaluate on the quadruped with guidedog eval RUN body=quadruped)",
                        choices=BODIES)
+    handler: bool = option(False, "the person at the other end of the harness walks behind the dog (docs/handler.md): "
+                                  "its observation keys, events, team success; on | off")
+    handler_radius: float = option(_HANDLER.handler_radius, "handler: its body's radius (m)")
+    handler_length: float = option(_HANDLER.handler_length, "handler: the harness length L (m)")
+    handler_side: str = option(_HANDLER.handler_side, "handler: where it walks: behind | left | right (of the dog)",
+                               choices=HANDLER_SIDES)
+    handler_lag: float = option(_HANDLER.handler_lag, "handler: it walks to where the handle was this long ago (s)")
+    handler_speed: float = option(_HANDLER.handler_speed, "handler: its top speed (m/s)")
+    handler_stiffness: float = option(_HANDLER.handler_stiffness, "handler: the taut harness's pull on the dog per "
+                                                                  "metre of stretch (N/m; 0: it never slows the dog)")
+    handler_side_rate: float = option(_HANDLER.handler_side_rate, "handler: how fast the handle swings to its side "
+                                                                  "(rad per metre the dog walks)")
+    near_miss_distance: float = option(_HANDLER.near_miss_distance, "handler: a pedestrian this close (m, body to "
+                                                                    "body) is a near miss")
+    arrival_margin: float = option(_HANDLER.arrival_margin, "handler: team success needs it within handler_length + "
+                                                            "this (m) of the goal when the dog arrives")
+    handler_observation: bool = option(True, "handler: append its keys (handler_position, handler_velocity, "
+                                             "harness_tension, handler_collision) to observation_keys")
+    handler_collision_reward: float = option(0.0, "handler: reward on a handler collision (0: off)")
+    handler_clearance_reward: float = option(0.0, "handler: reward per metre the handler's clearance falls short of "
+                                                  "handler_clearance_margin (negative: a penalty; 0: off)")
+    handler_clearance_margin: float = option(0.3, "handler: the clearance (m) below which that reward applies",
+                                             minimum=0)
+    handler_tension_reward: float = option(0.0, "handler: reward per metre of harness stretch (0: off)")
 
     def __post_init__(self):
         super().__post_init__()
-        self.observation_keys = tuple(self.observation_keys)
+        keys = tuple(self.observation_keys)
         if self.observation_mode:
             preset = OBSERVATION_MODES[self.observation_mode]
-            if self.observation_keys not in (DEFAULT_OBSERVATION_KEYS, preset):
+            if keys not in (DEFAULT_OBSERVATION_KEYS, preset, preset + HANDLER_OBSERVATION_KEYS):
                 raise ConfigError(f"config keys 'observation_mode' ({self.observation_mode}) and 'observation_keys' "
-                                  f"({','.join(self.observation_keys)}) disagree: give one of them")
-            self.observation_keys = preset
+                                  f"({','.join(keys)}) disagree: give one of them")
+            keys = preset
+        try:
+            handler = self.handler_config()
+        except ValueError as e:
+            raise ConfigError(f"config key {e}") from None
+        weights = [f for f in ("handler_collision_reward", "handler_clearance_reward", "handler_tension_reward")
+                   if getattr(self, f)]
+        if weights and not handler.on:
+            raise ConfigError(f"config key {weights[0]!r} needs handler=on")
+        if handler.on and self.handler_observation and not set(HANDLER_OBSERVATION_KEYS) & set(keys):
+            keys = keys + HANDLER_OBSERVATION_KEYS  # appended: a world without the handler keeps its sizes
+        self.observation_keys = keys
         try:
             resolve_scales(self.observation_keys)  # every key needs a scale (guidedog.envs.flat)
         except ValueError as e:
             raise ConfigError(f"config key 'observation_keys': {e}") from None
 
+    def handler_config(self) -> HandlerConfig:
+        """The world's :class:`~guidedog.envs.handler.HandlerConfig` of these keys (a ``ValueError`` naming a bad
+        one)."""
+        return HandlerConfig(**{name: getattr(self, name) for name in HandlerConfig.option_names()})
+
+    def with_handler(self) -> NavigationConfig:
+        """This config with the handler in the world and the policy's observation unchanged: how a policy trained
+        without one is evaluated with one (``guidedog eval RUN handler=on``)."""
+        return dataclasses.replace(self, handler=True, handler_observation=False)
+
 
 def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, heading_bins: int = 8,
                    grid_subdivisions: int = 1) -> list:
-    """[FlatObservation, GridDiscretisation?, reward transform, EpisodeStatistics] for ``cfg``: every algorithm's
-    env has "observation" (the flat vector of ``cfg.observation_keys``)."""
+    """[FlatObservation, GridDiscretisation?, reward transform, HandlerReward?, EpisodeStatistics] for ``cfg``:
+    every algorithm's env has "observation" (the flat vector of ``cfg.observation_keys``); the handler's reward
+    terms only when the handler is on and one of their weights is not 0."""
     transforms = [FlatObservation(cfg.observation_keys)]
     if grid_state:
         transforms.append(GridDiscretisation.from_layout(layout, heading_bins=heading_bins,
                                                          subdivisions=grid_subdivisions))
     transforms.append(reward_transform(cfg, layout))
-    transforms.append(EpisodeStatistics())
+    if cfg.handler and (cfg.handler_collision_reward or cfg.handler_clearance_reward or cfg.handler_tension_reward):
+        transforms.append(HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward,
+                                        cfg.handler_clearance_margin, cfg.handler_tension_reward))
+    transforms.append(EpisodeStatistics(handler=cfg.handler))
     return transforms
 
 

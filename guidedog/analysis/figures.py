@@ -15,6 +15,7 @@ grid. Raw layers are rasterised so the SVGs stay small.
 | ``fig7_goal_{episodes,frames}``       | Fig. 7 | mean and median steps to the goal, success rate             |
 | ``fig8_collisions_{episodes,frames}`` | Fig. 8 | collisions per episode, smoothed                            |
 | ``fig9_reward_box`` / ``fig10_steps_box`` | Figs. 9-10 | per-layout box plots, seed-level test results annotated |
+| ``fig11_team``                        | (new)  | with the handler: success, collision-free and team success |
 """
 
 from __future__ import annotations
@@ -289,6 +290,41 @@ def _box_figures(analysis, layouts, algorithms, colors, out: Path, formats, figu
         figures.append({"id": stem, "title": title, "caption": caption, "files": files})
 
 
+def _team_figure(analysis, layouts, algorithms, colors, out: Path, formats, figures: list) -> None:
+    """Greedy success, collision-free success and team success side by side, one dot per seed and the mean, for
+    the runs that walked with the handler (issue 16); nothing when none did."""
+    rows = [r for r in analysis["seed_rows"] if math.isfinite(r.get("eval_team_success_rate", math.nan))]
+    if not rows:
+        return
+    metrics = (("eval_success_rate", "success"), ("eval_collision_free_success_rate", "collision-free"),
+               ("eval_team_success_rate", "team"))
+    fig, axes = _grid(1, len(layouts), height=3.6)
+    for j, layout in enumerate(layouts):
+        ax = axes[0, j]
+        names = [a for a in algorithms if any(r["layout"] == layout and r["algorithm"] == a for r in rows)]
+        width = 0.8 / max(len(names), 1)
+        for k, algo in enumerate(names):
+            mine = [r for r in rows if r["layout"] == layout and r["algorithm"] == algo]
+            for m, (metric, _) in enumerate(metrics):
+                values = np.array([r[metric] for r in mine], dtype=float)
+                x = m - 0.4 + width * (k + 0.5)
+                ax.bar(x, np.nanmean(values), width * 0.9, color=colors[algo], alpha=0.35,
+                       label=algo if m == 0 else None)
+                ax.scatter(np.full(len(values), x), values, s=14, color="black", zorder=3)
+        ax.set_xticks(range(len(metrics)), [label for _, label in metrics])
+        ax.set_ylim(0, 1.05)
+        ax.set_title(layout, fontsize=10)
+        ax.set_ylabel("greedy rate (final policy)", fontsize=8)
+        ax.legend(fontsize=7)
+    fig.suptitle("With the handler: success, collision-free success and team success", fontsize=10,
+                 y=1 - 0.02 / fig.get_figheight())
+    files = _finish(fig, axes, out / "fig11_team", formats)
+    figures.append({"id": "fig11_team", "title": "Team success (the handler)", "files": files, "caption": (
+        "Final greedy evaluation per seed (dots) and the mean over seeds (bars): the dog's success, its "
+        "collision-free success, and team success (the handler near the goal when the dog arrived, and no "
+        "handler collision).")})
+
+
 def _annotation(analysis, layout: str, metric: str) -> str:
     test = analysis.get("tests", {}).get(layout, {}).get(metric)
     if not test or not test["pairs"]:
@@ -321,6 +357,7 @@ def make_figures(out: str | Path, analysis: Mapping[str, Any] | None = None, win
     figures: list[dict[str, Any]] = []
     _time_series(curves, layouts, algorithms, colors, fig_dir, formats, figures)
     _box_figures(analysis, layouts, algorithms, colors, fig_dir, formats, figures)
-    order = ["fig4", "fig5", "fig6", "fig7", "fig8", "fig9", "fig10"]
+    _team_figure(analysis, layouts, algorithms, colors, fig_dir, formats, figures)
+    order = ["fig4", "fig5", "fig6", "fig7", "fig8", "fig9", "fig10", "fig11"]
     figures.sort(key=lambda f: (order.index(f["id"].split("_")[0]), f["id"]))
     return figures

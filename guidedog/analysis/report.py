@@ -202,6 +202,7 @@ def _tables(analysis) -> list[str]:
                          f"{mean_ci(cell['eval_spl'])} | {mean_ci(cell['eval_median_steps_to_goal'])} | "
                          f"{mean_ci(cell['eval_steps'])} | {mean_ci(cell['eval_collisions'])} | "
                          f"{mean_ci(cell['eval_fell'])} | {mean_ci(cell['eval_return'])} |")
+    lines += _handler_table(analysis)
     lines += ["", "### Interquartile mean across seeds [stratified bootstrap 95% CI]", "",
               f"IQM = mean of the middle 50% of the runs (robust to one lucky or broken seed); percentile bootstrap "
               f"with {analysis['reps']} resamples of the runs (rliable's method).", "",
@@ -228,6 +229,32 @@ def _tables(analysis) -> list[str]:
             lines.append(f"- IQM {METRICS[metric][0]}: " + "; ".join(cells))
         lines.append("")
     lines.append("")
+    return lines
+
+
+def _handler_table(analysis) -> list[str]:
+    """The team's numbers (issue 16), only where some run walked with the handler."""
+    summ, rows = analysis["summary"], analysis["seed_rows"]
+    if not any(math.isfinite(r.get("eval_team_success_rate", math.nan)) for r in rows):
+        return []
+    lines = ["", "### The handler: team success (final greedy evaluation)", "",
+             "Team success: the dog reached the goal, the handler was within the harness length + 0.3 m of it then, "
+             "and it never collided ([docs/handler.md](docs/handler.md)).", "",
+             "| layout | algorithm | seeds | success | collision-free success | team success | handler collisions / "
+             "episode | near misses / episode | handler min clearance (m) | handler heading change (rad/m) | peak "
+             "tension (m) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for layout in analysis["layouts"]:
+        for algo in analysis["algorithms"]:
+            cell = summ.get(layout, {}).get(algo)
+            if not cell or cell["eval_team_success_rate"]["n"] == 0:
+                continue
+            lines.append(f"| {layout} | {display(algo)} | {cell['eval_team_success_rate']['n']} | "
+                         f"{mean_ci(cell['eval_success_rate'], True)} | "
+                         f"{mean_ci(cell['eval_collision_free_success_rate'], True)} | "
+                         f"{mean_ci(cell['eval_team_success_rate'], True)} | "
+                         f"{mean_ci(cell['eval_handler_collisions'])} | {mean_ci(cell['eval_near_misses'])} | "
+                         f"{mean_ci(cell['eval_handler_min_clearance'])} | "
+                         f"{mean_ci(cell['eval_handler_smoothness'])} | {mean_ci(cell['eval_peak_tension'])} |")
     return lines
 
 

@@ -48,8 +48,17 @@ METRICS: dict[str, tuple[str, bool]] = {
     "collisions": ("collisions per episode", False),
     "fell": ("falls per episode", False),
     "timed_out": ("time-outs per episode", False),
+    # the handler's (issue 16): NaN for runs without it; the report shows them only where some run has them
+    "team_success_rate": ("team success rate (dog and handler)", True),
+    "handler_collisions": ("handler collisions per episode", False),
     "eval_success_rate": ("greedy success rate", True),
     "eval_collision_free_success_rate": ("greedy collision-free success rate", True),
+    "eval_team_success_rate": ("greedy team success rate (dog and handler)", True),
+    "eval_handler_collisions": ("greedy handler collisions per episode", False),
+    "eval_near_misses": ("greedy near misses per episode", False),
+    "eval_handler_min_clearance": ("greedy handler minimum clearance (m)", True),
+    "eval_handler_smoothness": ("greedy handler path heading change (rad/m)", False),
+    "eval_peak_tension": ("greedy peak harness tension (m)", False),
     "eval_spl": ("greedy SPL", True),
     "eval_return": ("greedy return per episode", True),
     "eval_steps": ("greedy steps per episode", False),
@@ -147,6 +156,7 @@ def run_metrics(run: Mapping[str, Any], last: int = 100) -> dict[str, Any]:
         "steps": _mean(steps), "steps_to_goal": _mean(goal_steps),
         "median_steps_to_goal": float(np.median(goal_steps)) if len(goal_steps) else math.nan,
         "collisions": _mean(col("collisions")), "fell": _mean(col("fell")), "timed_out": _mean(col("timed_out")),
+        "team_success_rate": _mean(col("team_success")), "handler_collisions": _mean(col("handler_collisions")),
     })
     final = ((run.get("summary") or {}).get("final_greedy_eval")) or {}
     for key, name in _EVAL_KEYS.items():

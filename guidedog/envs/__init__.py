@@ -11,6 +11,7 @@ from guidedog.envs.events import EVENT_KEYS, EventConfig, ThesisReward, detect_e
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, observation_scales, pack_observation
 from guidedog.envs.gait import GaitConfig, Macro, control_tables
 from guidedog.envs.gym import GuideDogGymEnv, register_envs
+from guidedog.envs.handler import HandlerConfig
 from guidedog.envs.layout import Layout, LayoutError, PedestrianRoute, builtin_names, resolve_layout
 from guidedog.envs.lidar import LidarConfig
 from guidedog.envs.oracle import RouteFollower
@@ -26,6 +27,7 @@ _LAZY = {  # torch-dependent pieces load on first use, so the dm_env world impor
     "RESET_PROBABILITY": "guidedog.envs.batched",
     "FlatObservation": "guidedog.envs.transforms", "GridDiscretisation": "guidedog.envs.transforms",
     "GuideDogReward": "guidedog.envs.transforms", "ProgressReward": "guidedog.envs.transforms",
+    "HandlerReward": "guidedog.envs.transforms",
     "EpisodeStatistics": "guidedog.envs.transforms",
 }
 
@@ -38,7 +40,8 @@ def __getattr__(name):
 
 __all__ = [*_LAZY, "BatchedSimulator", "DEFAULT_OBSERVATION_KEYS", "EVENT_KEYS", "GuideDogGymEnv", "Randomisation",
     "ResetDistribution", "register_envs",
-    "EventConfig", "GaitConfig", "Layout", "LayoutError", "LidarConfig", "Macro", "Navigate", "PedestrianRoute",
+    "EventConfig", "GaitConfig", "HandlerConfig", "Layout", "LayoutError", "LidarConfig", "Macro", "Navigate",
+    "PedestrianRoute",
     "Quadruped", "RouteFollower", "ThesisReward", "World", "WorldIndex", "builtin_names", "control_tables",
     "detect_events", "load", "observation_scales", "pack_observation", "resolve_layout",
 ]

@@ -17,8 +17,9 @@ from guidedog.envs.task import load
 
 
 def draw_layout(layout: Layout, ax=None, route: bool = True, pedestrians: bool = True, trajectories=(),
-                title: str | None = None):
-    """Draw ``layout`` on a matplotlib axis (made if not given); ``trajectories``: iterables of (T, 2) xy."""
+                title: str | None = None, handler_trajectories=(), handler_radius: float = 0.2):
+    """Draw ``layout`` on a matplotlib axis (made if not given); ``trajectories``: iterables of (T, 2) xy of the
+    dog; ``handler_trajectories``: its handler's (dashed, the handler's body outlined where it ends)."""
     # matplotlib loads on first drawing: the world itself needs no plotting library (and main picks its backend)
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
@@ -43,6 +44,12 @@ def draw_layout(layout: Layout, ax=None, route: bool = True, pedestrians: bool =
     for i, traj in enumerate(trajectories):
         traj = np.asarray(traj)
         ax.plot(traj[:, 0], traj[:, 1], "-", lw=1.5, color=f"C{(i + 2) % 10}", label="trajectory" if i == 0 else None)
+    for i, traj in enumerate(handler_trajectories):
+        traj = np.asarray(traj)
+        colour = f"C{(i + 2) % 10}"
+        ax.plot(traj[:, 0], traj[:, 1], "--", lw=1.2, color=colour, alpha=0.8,
+                label="handler" if i == 0 else None)
+        ax.add_patch(Circle(traj[-1], handler_radius, fill=False, color=colour, lw=1))
     for xy, colour, label in ((layout.start_xy, "tab:blue", "start"), (layout.goal_xy, "tab:green", "goal")):
         ax.add_patch(Circle(xy, 0.2, color=colour, alpha=0.8))
         ax.annotate(label, xy + np.array([0.25, 0.1]), fontsize=8, color=colour)

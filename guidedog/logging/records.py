@@ -26,8 +26,9 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["COLUMNS", "COLUMN_TYPES", "FLOAT_COLUMNS", "INT_COLUMNS", "STR_COLUMNS", "EpisodeRecorder", "RecordsError",
-           "as_columns", "read_columns", "read_records", "shortest_route", "spl"]
+__all__ = ["COLUMNS", "COLUMN_TYPES", "FLOAT_COLUMNS", "HANDLER_COLUMNS", "INT_COLUMNS", "STR_COLUMNS",
+           "EpisodeRecorder", "RecordsError", "as_columns", "read_columns", "read_records", "shortest_route", "spl",
+           "team_success"]
 
 STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
          "min_clearance", "start_distance")
@@ -36,10 +37,18 @@ COLUMNS = (
     "return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length", "spl",
     "min_clearance", "start_distance", "epsilon", "lr", "entropy",
 )  # fmt: skip
+#: The handler's statistics (EpisodeStatistics(handler=True)) and the columns they give, written after
+#: :data:`COLUMNS` by a recorder of a world with the handler only (so every other run's file keeps its header):
+#: smoothness is the handler's absolute heading change per metre walked (rad/m), team success 0/1.
+HANDLER_STATS = ("handler_collisions", "near_misses", "handler_min_clearance", "handler_path_length",
+                 "handler_turning", "peak_tension", "team_arrived")
+HANDLER_COLUMNS = ("handler_collisions", "near_misses", "handler_min_clearance", "handler_path_length",
+                   "handler_smoothness", "peak_tension", "team_success")
 #: The one definition of the columns' types, used by the writer and by every reader of episodes.csv.
 STR_COLUMNS = ("algorithm", "layout")
-INT_COLUMNS = ("seed", "episode", "frames", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged")
-FLOAT_COLUMNS = tuple(name for name in COLUMNS if name not in STR_COLUMNS and name not in INT_COLUMNS)
+INT_COLUMNS = ("seed", "episode", "frames", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged",
+               "handler_collisions", "near_misses", "team_success")
+FLOAT_COLUMNS = tuple(name for name in COLUMNS + HANDLER_COLUMNS if name not in STR_COLUMNS and name not in INT_COLUMNS)
 COLUMN_TYPES: dict[str, type] = {
     **dict.fromkeys(STR_COLUMNS, str), **dict.fromkeys(INT_COLUMNS, int), **dict.fromkeys(FLOAT_COLUMNS, float),
 }
@@ -70,6 +79,13 @@ def spl(reached_goal: float, path_length: float, route_length: float) -> float:
     return (1.0 if success > 0.5 else 0.0) * route / max(route, path)
 
 
+def team_success(reached_goal, team_arrived, handler_collisions):
+    """Team success (issue 16): the dog reached the goal, the handler was near it at that moment, and the
+    handler never collided. Element-wise, bool."""
+    return ((np.asarray(reached_goal, float) > 0.5) & (np.asarray(team_arrived, float) > 0.5)
+            & (np.asarray(handler_collisions, float) == 0))
+
+
 class EpisodeRecorder:
     """Appends one row per finished episode to a CSV file at ``path`` (columns :data:`COLUMNS`).
 
@@ -79,7 +95,8 @@ class EpisodeRecorder:
     from 1. Opening an existing file appends to it and continues the
     numbering after its last row; its header must be :data:`COLUMNS` (else :class:`RecordsError`, so a file of
     another version is never mixed with new rows). Rows are flushed to the OS after every write (not
-    ``fsync``-ed: a killed process loses nothing, a power cut might).
+    ``fsync``-ed: a killed process loses nothing, a power cut might). ``handler=True`` (a world with the handler)
+    adds the :data:`HANDLER_COLUMNS`, from EpisodeStatistics(handler=True)'s statistics.
     """
 
     def __init__(
@@ -91,8 +108,12 @@ class EpisodeRecorder:
         route_length: float | None,
         *,
         episode_key: str = "episode",
+        handler: bool = False,
     ):
         self.path = Path(path)
+        self.handler = bool(handler)
+        self.columns = COLUMNS + (HANDLER_COLUMNS if self.handler else ())
+        self.stats = STATS + (HANDLER_STATS if self.handler else ())
         self.algorithm = str(algorithm)
         self.layout = str(layout)
         self.seed = seed
@@ -106,7 +127,7 @@ class EpisodeRecorder:
         if needs_newline:  # a row cut short by a killed process: start the next one on its own line
             self._file.write("\n")
         if needs_header:
-            self._writer.writerow(COLUMNS)
+            self._writer.writerow(self.columns)
         self._file.flush()
 
     # ------------------------------------------------------------------ writing
@@ -144,7 +165,7 @@ class EpisodeRecorder:
         where = tuple(index.T)
         found = False
         columns: dict[str, np.ndarray] = {}
-        for name in STATS:
+        for name in self.stats:
             value = td.get(("next", self.episode_key, name), None)
             if value is None:
                 columns[name] = np.full(len(index), np.nan)
@@ -159,7 +180,8 @@ class EpisodeRecorder:
             )
         extras = {"epsilon": _number(epsilon), "lr": _number(lr), "entropy": _number(entropy)}
         rows = [
-            self._row({name: _number(columns[name][k]) for name in STATS}, frames, extras) for k in range(len(index))
+            self._row({name: _number(columns[name][k]) for name in self.stats}, frames, extras)
+            for k in range(len(index))
         ]
         self._write(rows)
         return rows
@@ -175,7 +197,7 @@ class EpisodeRecorder:
         """Write one episode from a mapping of the :data:`STATS` names (missing ones are NaN), for loops that do
         not go through a collector (e.g. an evaluation rollout); returns the row."""
         extras = {"epsilon": _number(epsilon), "lr": _number(lr), "entropy": _number(entropy)}
-        row = self._row({name: _number(stats.get(name)) for name in STATS}, frames, extras)
+        row = self._row({name: _number(stats.get(name)) for name in self.stats}, frames, extras)
         self._write([row])
         return row
 
@@ -194,12 +216,21 @@ class EpisodeRecorder:
         route = float(shortest_route(float(stats["start_distance"]), self.route_length))
         row["spl"] = spl(stats["reached_goal"], stats["path_length"], route)
         row.update(extras)
-        return {name: row[name] for name in COLUMNS}
+        if self.handler:
+            for name in ("handler_collisions", "near_misses", "handler_min_clearance", "handler_path_length",
+                         "peak_tension"):
+                value = float(stats[name])
+                row[name] = _as_int(value) if COLUMN_TYPES[name] is int else value
+            path = float(stats["handler_path_length"])
+            row["handler_smoothness"] = float(stats["handler_turning"]) / path if path > 0 else math.nan
+            row["team_success"] = int(team_success(stats["reached_goal"], stats["team_arrived"],
+                                                   stats["handler_collisions"]))
+        return {name: row[name] for name in self.columns}
 
     def _write(self, rows: Sequence[Mapping[str, Any]]) -> None:
         if self._file.closed:
             raise ValueError(f"EpisodeRecorder({self.path}) is closed")
-        self._writer.writerows([[_format(row[name]) for name in COLUMNS] for row in rows])
+        self._writer.writerows([[_format(row[name]) for name in self.columns] for row in rows])
         self._file.flush()
 
     # ------------------------------------------------------------------ helpers
@@ -208,9 +239,9 @@ class EpisodeRecorder:
         if not self.path.exists() or self.path.stat().st_size == 0:
             return 0, True, False
         header, rows, _ = _read_table(self.path)
-        if tuple(header or ()) != COLUMNS:
+        if tuple(header or ()) != self.columns:
             raise RecordsError(
-                f"{self.path} has the columns {list(header or ())}, not the {list(COLUMNS)} this version writes; "
+                f"{self.path} has the columns {list(header or ())}, not the {list(self.columns)} this version writes; "
                 "appending would corrupt it. Use another path (or move the old file away)."
             )
         last = 0

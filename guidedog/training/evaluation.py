@@ -14,13 +14,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from guidedog.algorithms import get_algorithm
 from guidedog.envs import resolve_layout
 from guidedog.logging import to_jsonable
-from guidedog.logging.records import shortest_route
+from guidedog.logging.records import HANDLER_STATS, shortest_route, team_success
 from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
 from guidedog.training.envs import EVAL_SEED_OFFSET, build_env
 from guidedog.training.run_folder import RunFolder, RunFolderError
 
 EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
                 "min_clearance", "start_distance")
+HANDLER_EPISODE_KEYS = HANDLER_STATS  # besides, in a world with the handler (EpisodeStatistics(handler=True))
 
 
 def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) -> dict:
@@ -29,8 +30,8 @@ def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) 
 
     Sub-env ``i`` plays episodes ``i, i + N, ...``; each finished episode's statistics are kept. Returns
     success rate, collision-free success rate, SPL, mean and median steps (median over successes), collisions,
-    falls and timeouts per episode, mean return. ``frames_hook(td)``, if given, sees every step's tensordict
-    (e.g. to render a GIF).
+    falls and timeouts per episode, mean return; with the handler, team success and the handler's measures
+    (:func:`summarise`). ``frames_hook(td)``, if given, sees every step's tensordict (e.g. to render a GIF).
     """
     return summarise(evaluate_episodes(env, policy, episodes, frames_hook), route_length)
 
@@ -49,15 +50,20 @@ def evaluate_episodes(env, policy, episodes: int, frames_hook=None) -> list[dict
             if frames_hook is not None:
                 frames_hook(stepped)
             done = stepped["next", "done"].reshape(n).numpy()
+            keys = EPISODE_KEYS + (HANDLER_EPISODE_KEYS if ("episode", "team_arrived") in stepped["next"].keys(True)
+                                   else ())
             for i in np.flatnonzero(done):
                 if started[i] <= quota[i]:
-                    results.append({k: float(stepped["next", "episode", k][i].item()) for k in EPISODE_KEYS})
+                    results.append({k: float(stepped["next", "episode", k][i].item()) for k in keys})
                 started[i] += 1
     return results
 
 
 def summarise(results: list[dict], route_length: float) -> dict:
-    """Aggregate per-episode statistics into the evaluation metrics."""
+    """Aggregate per-episode statistics into the evaluation metrics; with the handler's statistics also
+    ``team_success_rate`` (the dog at the goal, the handler near it then, no handler collision), the handler's
+    collisions and near misses per episode, its minimum clearance, path smoothness (rad/m) and peak tension
+    (m), each a mean over episodes."""
     if not results:
         return {"episodes": 0}
     arr = {k: np.array([r[k] for r in results]) for k in EPISODE_KEYS}
@@ -78,6 +84,21 @@ def summarise(results: list[dict], route_length: float) -> dict:
         "timed_out": float(arr["timed_out"].mean()),
         "diverged": float(arr["diverged"].mean()),
         "min_clearance": float(arr["min_clearance"].mean()),
+        **(_handler_summary(results, success) if HANDLER_EPISODE_KEYS[0] in results[0] else {}),
+    }
+
+
+def _handler_summary(results: list[dict], success: np.ndarray) -> dict:
+    arr = {k: np.array([r[k] for r in results]) for k in HANDLER_EPISODE_KEYS}
+    path = arr["handler_path_length"]
+    smoothness = np.where(path > 0, arr["handler_turning"] / np.maximum(path, 1e-12), np.nan)
+    return {
+        "team_success_rate": float(team_success(success, arr["team_arrived"], arr["handler_collisions"]).mean()),
+        "handler_collisions": float(arr["handler_collisions"].mean()),
+        "near_misses": float(arr["near_misses"].mean()),
+        "handler_min_clearance": float(arr["handler_min_clearance"].mean()),
+        "handler_smoothness": float(np.nanmean(smoothness)) if np.isfinite(smoothness).any() else float("nan"),
+        "peak_tension": float(arr["peak_tension"].mean()),
     }
 
 
@@ -95,11 +116,13 @@ class LoadedRun:
 
 
 def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
-             num_envs: int = 1, body: str | None = None) -> LoadedRun:
+             num_envs: int = 1, body: str | None = None, handler: bool | None = None) -> LoadedRun:
     """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
     saw; with ``body``, default the run's own, e.g. the quadruped for a policy trained on the fast body) and parts
     from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed`` defaults to the run's
-    seed + 20000: streams no training or periodic evaluation used."""
+    seed + 20000: streams no training or periodic evaluation used. ``handler=True`` puts the handler (the run's
+    own handler keys) in the world of a policy trained without one, its observation unchanged: how much the
+    handler changes the task; ``False`` for a run trained with one is an error (its policy observes it)."""
     folder = RunFolder(run_dir)
     if not folder.config_path.is_file():
         raise RunFolderError(f"{str(run_dir)!r} is not a run folder (no config.json)")
@@ -109,6 +132,11 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
     cfg = folder.read_config(algorithm.config_cls)
     if body:
         cfg = dataclasses.replace(cfg, body=body)
+    if handler and not getattr(cfg, "handler", False):
+        cfg = cfg.with_handler()
+    elif handler is False and getattr(cfg, "handler", False):
+        raise ValueError(f"{str(run_dir)!r} was trained with the handler and its policy observes it: evaluate it "
+                         "with the handler (leave out handler=off)")
     world = resolve_layout(layout or cfg.layout)
     seed = cfg.seed + 2 * EVAL_SEED_OFFSET if seed is None else int(seed)
     env = build_env(cfg, algorithm, world, num_envs, seed, curriculum=False)
@@ -123,21 +151,22 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
 
 
 def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 100, layout: str | None = None,
-                 seed: int | None = None, num_envs: int = 25, body: str | None = None) -> dict:
+                 seed: int | None = None, num_envs: int = 25, body: str | None = None,
+                 handler: bool | None = None) -> dict:
     """``episodes`` greedy episodes from the fixed start of a run's restored policy (see :func:`load_run`);
     the result is also written to ``<run_dir>/eval/<layout>_<checkpoint>_s<seed>.json`` (``<layout>_fast_...``
-    when the fast body walked)."""
+    when the fast body walked, ``..._handler_...`` when the handler walked too)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs), body)
+    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs), body, handler)
     try:
         result = evaluate(run.env, run.parts.greedy, episodes, run.layout.shortest_path_length())
     finally:
         run.env.close()
     result = {"run_dir": str(run_dir), "algorithm": run.cfg.algorithm, "trained_on": run.cfg.layout,
-              "layout": run.layout.name, "body": run.cfg.body, "checkpoint": checkpoint,
-              "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
-    tag = "" if run.cfg.body == "quadruped" else f"_{run.cfg.body}"
+              "layout": run.layout.name, "body": run.cfg.body, "handler": getattr(run.cfg, "handler", False),
+              "checkpoint": checkpoint, "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
+    tag = _tag(run.cfg)
     out = Path(run_dir) / "eval" / f"{run.layout.name}{tag}_{checkpoint}_s{run.seed}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
@@ -146,7 +175,7 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
 
 
 def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes_count: int | None = None,
-                 seed: int | None = None, body: str | None = None) -> dict:
+                 seed: int | None = None, body: str | None = None, handler: bool | None = None) -> dict:
     """One greedy episode on each maze of the held-out set ``name`` (``heldout_static``, ``heldout_dynamic``),
     from its own start to its own goal: the generalisation measure (issue 15). Maze k runs with the env seed
     ``seed + k`` (default: the run's seed + 20000 + k). Writes ``<run_dir>/eval/<name>[_fast]_<ckpt>_s<seed>.json``
@@ -158,7 +187,7 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
     first_seed = None
     for k, maze in enumerate(layouts):
         maze_seed = seed if first_seed is None else first_seed + k  # the first maze: the given or default seed
-        run = load_run(run_dir, checkpoint, maze, maze_seed, 1, body)
+        run = load_run(run_dir, checkpoint, maze, maze_seed, 1, body, handler)
         if first_seed is None:
             first_seed, cfg, frames = run.seed, run.cfg, run.state["counters"]["frames"]
         try:
@@ -168,11 +197,16 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
         results.append(episode)
         rows.append({"layout": maze.name, **episode})
     result = {"run_dir": str(run_dir), "algorithm": cfg.algorithm, "trained_on": cfg.layout, "layout": name,
-              "body": cfg.body, "checkpoint": checkpoint, "frames": frames, "seed": first_seed,
-              **summarise(results, float("nan")), "mazes": rows}
-    tag = "" if cfg.body == "quadruped" else f"_{cfg.body}"
+              "body": cfg.body, "handler": getattr(cfg, "handler", False), "checkpoint": checkpoint, "frames": frames,
+              "seed": first_seed, **summarise(results, float("nan")), "mazes": rows}
+    tag = _tag(cfg)
     out = Path(run_dir) / "eval" / f"{name}{tag}_{checkpoint}_s{first_seed}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
     result["json"] = str(out)
     return result
+
+
+def _tag(cfg) -> str:
+    """What an evaluation file's name says of the world beyond the layout: the fast body, the handler."""
+    return ("" if cfg.body == "quadruped" else f"_{cfg.body}") + ("_handler" if getattr(cfg, "handler", False) else "")

@@ -124,7 +124,8 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
     info = {"algorithm": cfg.algorithm, "layout": layout.name, "seed": cfg.seed}
     media_env = functools.partial(world, 1, cfg.seed + EVAL_SEED_OFFSET, False) if cfg.media else None
     hooks += [
-        RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length),
+        RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length,
+                    handler=getattr(cfg, "handler", False)),
         ProgressHook(f"{cfg.algorithm} {layout.name}", enabled=cfg.progress),
         EvaluationHook(eval_env, parts.greedy, cfg.eval_episodes, cfg.eval_every, route_length,
                        folder.path / "evaluations.csv"),

@@ -17,7 +17,7 @@ from guidedog.envs.events import ThesisReward
 from guidedog.envs.layout import Layout
 from guidedog.envs.transforms._common import as_float32, as_keys, check_finite, require
 
-__all__ = ["GuideDogReward", "ProgressReward"]
+__all__ = ["GuideDogReward", "HandlerReward", "ProgressReward"]
 
 
 class _EventReward(Transform):
@@ -198,3 +198,45 @@ class ProgressReward(_EventReward):
             f"fall={self.fall}, goal={self.goal}, gamma={self.gamma}, "
             f"zero_terminal_potential={self.zero_terminal_potential})"
         )
+
+
+class HandlerReward(Transform):
+    """Handler-aware terms added to the reward already in ``out_key`` (put it after the dog's reward
+    transform): ``collision * [handler_collision] + clearance * max(0, margin - handler_clearance)
+    + tension * harness_tension`` (issue 16). Off unless given weights: every default is 0.
+
+    Why these: team success needs zero handler collisions, which the dog's own reward never sees; the clearance
+    term pays for room around the handler before it touches anything (a shaping signal the sparse collision
+    lacks, per metre short of ``margin``); the tension term, per metre of harness stretch, for leaving the
+    handler behind. Float64 maths, cast to the reward's dtype.
+    """
+
+    def __init__(self, collision: float = 0.0, clearance: float = 0.0, margin: float = 0.3, tension: float = 0.0, *,
+                 collision_key: NestedKey = "handler_collision", clearance_key: NestedKey = "handler_clearance",
+                 tension_key: NestedKey = "harness_tension", out_key: NestedKey = "reward"):
+        super().__init__(in_keys=[collision_key, clearance_key, tension_key], out_keys=[out_key])
+        self.collision = check_finite("collision", collision)
+        self.clearance = check_finite("clearance", clearance)
+        self.margin = check_finite("margin", margin)
+        self.tension = check_finite("tension", tension)
+        if self.margin < 0:
+            raise ValueError(f"margin must be >= 0 metres, got {margin}")
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        where = "next tensordict (the step's handler keys: is the handler on?)"
+        collision, clearance, tension = (require(next_tensordict, key, self, where).to(torch.float64)
+                                         for key in self.in_keys)
+        reward = require(next_tensordict, self.out_keys[0], self, "next tensordict")
+        extra = (self.collision * collision + self.clearance * torch.clamp(self.margin - clearance, min=0.0)
+                 + self.tension * tension)
+        next_tensordict.set(self.out_keys[0], (reward.to(torch.float64) + extra.reshape(reward.shape)).to(reward.dtype))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline use: add the terms to stored transitions' rewards (``tensordict`` with a "next" entry)."""
+        tensordict.set("next", self._step(tensordict, require(tensordict, "next", self, "transition tensordict")))
+        return tensordict
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(collision={self.collision}, clearance={self.clearance}, "
+                f"margin={self.margin}, tension={self.tension})")

@@ -29,6 +29,13 @@ class EpisodeStatistics(Transform):
     True the ("next", "episode", ...) entries are the finished episode's totals, ready to log. "timed_out" reads
     the env's event of the same name (``timed_out_key``). Float inputs are read at float32 precision.
 
+    With ``handler=True`` (a world with the handler, issue 16) also: "handler_collisions" and "near_misses"
+    (counts of steps with the handler's events), "handler_min_clearance" (its smallest clearance, m),
+    "handler_path_length" and "handler_turning" (the metres it walked and its absolute heading change, radians:
+    smoothness is their ratio), "peak_tension" (the harness's largest stretch, m) and "team_arrived" (0/1: at
+    the step the dog reached the goal, the handler was near it too); team success is ``reached_goal and
+    team_arrived and handler_collisions == 0``.
+
     Like TorchRL's RewardSum, the counters live in the tensordict (registered in the state spec) rather than
     in the transform, so partial resets, ``rollout``, collectors and batched envs need no hidden state:
     each step adds to the pre-step values, and ``_reset`` restarts only the sub-envs in the "_reset" mask.
@@ -37,6 +44,8 @@ class EpisodeStatistics(Transform):
     STATS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
              "min_clearance",
              "start_distance")
+    HANDLER_STATS = ("handler_collisions", "near_misses", "handler_min_clearance", "handler_path_length",
+                     "handler_turning", "peak_tension", "team_arrived")
 
     def __init__(
         self,
@@ -52,13 +61,16 @@ class EpisodeStatistics(Transform):
         diverged_key: NestedKey = "diverged",
         distance_key: NestedKey | None = "geodesic_distance",
         reset_key: NestedKey = "_reset",
+        handler: bool = False,
     ):
         if not isinstance(prefix, str) or not prefix:
             raise ValueError(f"prefix must be a non-empty str, got {prefix!r}")
+        self.stats = self.STATS + (self.HANDLER_STATS if handler else ())
         super().__init__(
             in_keys=[reward_key, gps_key, lidar_key, collision_key, fall_key, goal_key, timed_out_key],
-            out_keys=[(prefix, name) for name in self.STATS],
+            out_keys=[(prefix, name) for name in self.stats],
         )
+        self.handler = bool(handler)
         self.prefix = prefix
         self.reward_key, self.gps_key, self.lidar_key = self.in_keys[:3]
         self.collision_key, self.fall_key, self.goal_key, self.timed_out_key = self.in_keys[3:]
@@ -68,8 +80,11 @@ class EpisodeStatistics(Transform):
 
     def _initial(self, tensordict_reset: TensorDictBase, shape: torch.Size) -> dict[str, torch.Tensor]:
         lidar = require(tensordict_reset, self.lidar_key, self, "reset tensordict")
-        values = {name: torch.zeros(shape, dtype=torch.float32, device=lidar.device) for name in self.STATS}
+        values = {name: torch.zeros(shape, dtype=torch.float32, device=lidar.device) for name in self.stats}
         values["min_clearance"] = lidar.min(dim=-1, keepdim=True).values.to(torch.float32).reshape(shape)
+        if self.handler:
+            for name, key in (("handler_min_clearance", "handler_clearance"), ("peak_tension", "harness_tension")):
+                values[name] = as_float32(require(tensordict_reset, key, self, "reset tensordict")).reshape(shape)
         distance = None if self.distance_key is None else tensordict_reset.get(self.distance_key, None)
         values["start_distance"] = (torch.full(shape, math.nan, device=lidar.device) if distance is None
                                     else distance.reshape(shape).to(torch.float32))
@@ -123,6 +138,21 @@ class EpisodeStatistics(Transform):
             "min_clearance": torch.minimum(previous("min_clearance", math.inf), clearance),
             "start_distance": previous("start_distance", math.nan),
         }
+        if self.handler:
+            def value(key):
+                return as_float32(require(next_tensordict, key, self, nxt)).reshape(shape).to(torch.float32)
+
+            updates.update({
+                "handler_collisions": previous("handler_collisions", 0.0) + flag("handler_collision"),
+                "near_misses": previous("near_misses", 0.0) + flag("near_miss"),
+                "handler_min_clearance": torch.minimum(previous("handler_min_clearance", math.inf),
+                                                       value("handler_clearance")),
+                "handler_path_length": previous("handler_path_length", 0.0) + value("handler_step"),
+                "handler_turning": previous("handler_turning", 0.0) + value("handler_turn"),
+                "peak_tension": torch.maximum(previous("peak_tension", 0.0), value("harness_tension")),
+                "team_arrived": torch.maximum(previous("team_arrived", 0.0),
+                                              flag(self.goal_key) * flag("handler_at_goal")),
+            })
         for name, value in updates.items():
             next_tensordict.set((self.prefix, name), value)
         return next_tensordict
@@ -135,7 +165,7 @@ class EpisodeStatistics(Transform):
 
     def _stat_specs(self, batch: torch.Size, device) -> Composite:
         return Composite(
-            {name: Unbounded(shape=(*batch, 1), dtype=torch.float32, device=device) for name in self.STATS},
+            {name: Unbounded(shape=(*batch, 1), dtype=torch.float32, device=device) for name in self.stats},
             shape=batch,
             device=device,
         )
@@ -154,4 +184,5 @@ class EpisodeStatistics(Transform):
         return input_spec
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(prefix={self.prefix!r}, reward_key={self.reward_key!r})"
+        handler = ", handler=True" if self.handler else ""
+        return f"{type(self).__name__}(prefix={self.prefix!r}, reward_key={self.reward_key!r}{handler})"

@@ -30,8 +30,9 @@ class ProgressHook(Hook):
                                  ret=f"{np.mean([r['return'] for r in records.recent]):.1f}")
         result = trainer.state.get("evaluation")
         if result is not None:
+            team = f", team {result['team_success_rate']:.0%}" if "team_success_rate" in result else ""
             self.write(f"[eval @ {trainer.frames} frames] success {result['success_rate']:.0%} "
-                       f"(collision-free {result['collision_free_success_rate']:.0%}), SPL {result['spl']:.2f}, "
+                       f"(collision-free {result['collision_free_success_rate']:.0%}{team}), SPL {result['spl']:.2f}, "
                        f"steps {result['steps']:.0f}, collisions {result['collisions']:.1f}, "
                        f"return {result['return']:.1f}")
 

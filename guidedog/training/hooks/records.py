@@ -19,14 +19,15 @@ class RecordsHook(Hook):
     name = "records"
 
     def __init__(self, path: str | Path, algorithm: str, layout: str, seed: int, route_length: float,
-                 window: int = 100):
+                 window: int = 100, handler: bool = False):
         self.args = (Path(path), algorithm, layout, seed, route_length)
+        self.handler = handler  # a world with the handler: its columns too
         self.recorder: EpisodeRecorder | None = None
         self.recent: deque = deque(maxlen=window)
         self.diverged = 0  # episodes whose physics broke down (ended, their sub-env reset)
 
     def on_start(self, trainer: Trainer) -> None:
-        self.recorder = EpisodeRecorder(*self.args)
+        self.recorder = EpisodeRecorder(*self.args, handler=self.handler)
 
     def on_batch(self, trainer: Trainer, batch: TensorDictBase) -> None:
         s = trainer.schedule

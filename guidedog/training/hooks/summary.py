@@ -52,7 +52,8 @@ def format_summary(summary: dict) -> str:
         f"\n{summary['algorithm']} on {summary['layout']} (seed {summary['seed']}): {summary['frames']} frames, "
         f"{summary['episodes']} training episodes, {summary['wall_seconds']:.0f} s",
         f"greedy policy from the fixed start over {e.get('episodes', 0)} episodes: "
-        f"success {e.get('success_rate', nan):.0%} (collision-free {e.get('collision_free_success_rate', nan):.0%}), "
+        f"success {e.get('success_rate', nan):.0%} (collision-free {e.get('collision_free_success_rate', nan):.0%}"
+        + (f", team {e['team_success_rate']:.0%}" if "team_success_rate" in e else "") + "), "
         f"SPL {e.get('spl', nan):.2f}, median steps to goal {e.get('median_steps_to_goal', nan):.0f}, "
         f"collisions/episode {e.get('collisions', nan):.2f}, falls/episode {e.get('fell', nan):.2f}",
         f"best greedy success {summary['best_greedy_eval'].get('success_rate', nan):.0%} "
