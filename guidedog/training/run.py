@@ -44,10 +44,11 @@ NOT_COMPARED = ("resume", "run_dir")  # where the run lives, not what it compute
 
 def default_run_dir(cfg) -> Path:
     """``runs/<algorithm>_<layout>_s<seed>``; trained on generated mazes ``runs/<algorithm>_mazes<N>_s<seed>``, and
-    ``_fast`` after the seed for the fast body."""
+    ``_fast`` after the seed for the fast body, ``_handler`` with the handler."""
     where = f"mazes{cfg.train_mazes}" if getattr(cfg, "train_mazes", 0) else resolve_layout(cfg.layout).name
     body = "_fast" if getattr(cfg, "body", "quadruped") == "fast" else ""
-    return Path("runs") / f"{cfg.algorithm}_{where}_s{cfg.seed}{body}"
+    handler = "_handler" if getattr(cfg, "handler", False) else ""
+    return Path("runs") / f"{cfg.algorithm}_{where}_s{cfg.seed}{body}{handler}"
 
 
 def resolve_config(algorithm: Algorithm, base, overrides: dict):

@@ -1,0 +1,119 @@
+"""The handler's table (issue 16): train seeds of the handler recipe, score each final policy with the handler,
+and the baseline: a policy trained without a handler, evaluated with one.
+
+    python benchmarks/handler.py [--seeds 3] [--episodes 100] [--out runs/handler]
+        [--baseline runs/ppo_dynamic_s0 ...] [--recipe recipes/ppo_handler.py] [--set key=value ...]
+
+Resumable: a seed whose run finished (``summary.json``) is kept, one with a checkpoint is resumed, one without is
+started again; evaluations already written are read back (``<run>/eval/handler_benchmark.json``, and
+``<out>/baseline.json``). Each run's final policy (``last.pt``) plays ``--episodes`` greedy episodes of its own
+maze (built-in ``dynamic``) from the fixed start with the handler (``guidedog eval``'s function). The baseline
+rows evaluate each ``--baseline`` run (default ``runs/ppo_dynamic_s0``, trained by ``recipes/ppo_dynamic.py``
+without a handler) the same way, with the handler (``guidedog eval RUN handler=on``: its observation unchanged)
+and without. Prints, per row: success, collision-free success, team success, handler collisions and near misses
+per episode, the handler's minimum clearance, heading change per metre and peak tension, each the mean over
+seeds with a percentile-bootstrap 95% CI (``guidedog.analysis.statistics.iqm_ci``: for up to 3 seeds the IQM is
+the mean); writes the table to ``<out>/handler.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from guidedog.analysis.statistics import iqm_ci  # noqa: E402
+from guidedog.training.evaluation import evaluate_run  # noqa: E402
+
+METRICS = ("success_rate", "collision_free_success_rate", "team_success_rate", "handler_collisions", "near_misses",
+           "handler_min_clearance", "handler_smoothness", "peak_tension")
+
+
+def train(recipe: str, run_dir: Path, seed: int, overrides: list[str]) -> None:
+    if (run_dir / "summary.json").is_file():
+        return
+    if (run_dir / "checkpoints" / "last.pt").is_file():
+        args = [f"resume={run_dir}"]
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        args = [f"seed={seed}", f"run_dir={run_dir}", "media=false", *overrides]
+    print(f"training {run_dir} ({' '.join(args)})", flush=True)
+    subprocess.run([sys.executable, recipe, *args], check=True)
+
+
+def cached(path: Path, key: str, compute) -> dict:
+    """``compute()`` once, kept under ``key`` in the JSON file ``path``."""
+    done = json.loads(path.read_text()) if path.is_file() else {}
+    if key not in done:
+        done[key] = {k: v for k, v in compute().items() if k in METRICS or k in ("episodes", "frames", "run_dir")}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(done, indent=2, default=float) + "\n")
+    return done[key]
+
+
+def _fmt(metric: str, value: float) -> str:
+    if metric.endswith("rate"):
+        return f"{100 * value:.0f}%"
+    return f"{value:.3f}" if metric in ("handler_min_clearance", "peak_tension") else f"{value:.2f}"
+
+
+def table(rows: dict[str, list[dict]]) -> str:
+    head = "| row | seeds | " + " | ".join(METRICS) + " |\n|" + "---|" * (len(METRICS) + 2) + "\n"
+    lines = []
+    for name, results in rows.items():
+        cells = []
+        for m in METRICS:
+            ci = iqm_ci([r.get(m, float("nan")) for r in results], reps=10_000)
+            if ci["n"] == 0:
+                cells.append("-")
+                continue
+            lo, hi = ci["ci_low"], ci["ci_high"]
+            cells.append(_fmt(m, ci["iqm"]) + ("" if ci["n"] < 2 else f" [{_fmt(m, lo)}, {_fmt(m, hi)}]"))
+        lines.append(f"| {name} | {len(results)} | " + " | ".join(cells) + " |")
+    return head + "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--recipe", default="recipes/ppo_handler.py")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--out", default="runs/handler")
+    parser.add_argument("--baseline", nargs="*", default=["runs/ppo_dynamic_s0"],
+                        help="runs trained without a handler, evaluated with one (none: no baseline rows)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every run")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    name = Path(args.recipe).stem
+    rows: dict[str, list[dict]] = {}
+    for seed in range(args.seeds):
+        run_dir = out / f"{name}_s{seed}"
+        train(args.recipe, run_dir, seed, args.set)
+        result = cached(run_dir / "eval" / "handler_benchmark.json", f"last_{args.episodes}",
+                        lambda run_dir=run_dir: evaluate_run(run_dir, "last", args.episodes))
+        rows.setdefault(f"{name} (handler on, handler-aware reward)", []).append(result)
+    for base in args.baseline:
+        if not (Path(base) / "checkpoints" / "last.pt").is_file():
+            print(f"(no baseline: {base} has no checkpoints/last.pt; train it with python recipes/ppo_dynamic.py)")
+            continue
+        for handler, label in ((True, "with the handler"), (False, "without the handler")):
+            result = cached(out / "baseline.json", f"{base}:{handler}:{args.episodes}",
+                            lambda base=base, handler=handler: evaluate_run(base, "last", args.episodes,
+                                                                            handler=handler or None))
+            rows.setdefault(f"baseline: {Path(base).name} (trained without a handler), evaluated {label}",
+                            []).append(result)
+    text = table(rows)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "handler.md").write_text(f"`python benchmarks/handler.py {' '.join(argv or sys.argv[1:])}`\n\n{text}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""PPO that guides a person (issue 16): the `dynamic` maze with the handler on the harness behind the dog, a reward
+that minds the handler, composed from the library's parts as recipes/ppo_dynamic.py is.
+
+    python recipes/ppo_handler.py [key=value ...]                 # --help lists every key; handler_side=right too
+    python recipes/ppo_handler.py resume=runs/ppo_dynamic_s0_handler total_frames=800000
+    guidedog eval runs/ppo_dynamic_s0_handler episodes=100        # team success of the final policy
+    python benchmarks/handler.py                                  # 3 seeds, the issue's table (docs/handler.md)
+
+What changes against ppo_dynamic: ``handler=on`` (the world gains the handler; the policy reads its position,
+velocity, harness tension and "handler collided" bit besides the thesis's keys), and two reward terms for it
+(:class:`~guidedog.envs.transforms.HandlerReward`): -1 for each macro the handler touches a wall or a pedestrian,
+as the dog's own collision costs, and clearance shaping, -2 per metre the handler's clearance falls short of
+0.3 m, paid before it touches anything (at 0.1 m: -0.4 a macro, five macros' progress). Everything else is
+ppo_dynamic's (progress shaping, the free-cell start curriculum) but 500k macro-steps, not 300k: the task is
+harder (about 25 minutes on 2 cores).
+"""
+
+import functools
+import sys
+
+import torch
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.parts import OnPolicyParts
+from guidedog.algorithms.ppo import PPOConfig
+from guidedog.envs import make_env, resolve_layout
+from guidedog.envs.transforms import EpisodeStatistics, FlatObservation, HandlerReward
+from guidedog.errors import one_line_errors
+from guidedog.modules import make_actor_critic
+from guidedog.training import assemble, config_from_cli, open_folder
+from guidedog.training.envs import uses_curriculum, world_options
+
+DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collision_reward=-1.0,
+                handler_clearance_reward=-2.0, handler_clearance_margin=0.3, total_frames=500_000)
+
+
+def world(cfg, layout, num_envs, seed, curriculum, training=False):
+    """The batched world with the handler (world_options passes handler=True and its knobs); the transforms: the
+    flat observation (the handler's keys appended to the thesis's), the dog's reward, the handler's terms added
+    to it, and per-episode totals with the handler's (collisions, near misses, clearance, path, tension, team
+    arrival)."""
+    env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
+    handler = HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward, cfg.handler_clearance_margin,
+                            cfg.handler_tension_reward)
+    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), reward_transform(cfg, layout), handler,
+                                       EpisodeStatistics(handler=True)))
+
+
+def main(argv):
+    cfg = config_from_cli(PPOConfig(**DEFAULTS), argv)  # resume= reads the saved config
+    with one_line_errors():
+        layout = resolve_layout(cfg.layout)
+        folder = open_folder(cfg)  # runs/ppo_dynamic_s<seed>_handler, locked until the run ends
+        torch.manual_seed(cfg.seed)
+        env = world(cfg, layout, cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
+
+        # modules from the env's specs (the flat observation has the handler's 6 entries more than ppo_dynamic's)
+        model = make_actor_critic(env, shared=tuple(cfg.shared), actor_hidden=tuple(cfg.actor_hidden),
+                                  critic_hidden=tuple(cfg.critic_hidden))
+        actor, critic = model.get_policy_operator(), model.get_value_operator()
+        advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
+        loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
+                           critic_coeff=cfg.critic_coef, normalize_advantage=cfg.normalize_advantage)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+
+        def schedules(frames):
+            for group in optimizer.param_groups:
+                group["lr"] = linear(cfg.lr, cfg.lr_end, frames, cfg.total_frames)
+            return {"lr": optimizer.param_groups[0]["lr"]}
+
+        parts = OnPolicyParts(policy=actor, greedy=actor, loss=loss, advantage=advantage,
+                              modules={"actor_critic": model}, optimizer=optimizer,
+                              frames_per_batch=cfg.frames_per_batch, epochs=cfg.epochs,
+                              minibatch_size=cfg.minibatch_size, grad_clip=cfg.max_grad_norm, schedules=schedules)
+        with folder:  # the trainer and its hooks; evaluations report team success beside success
+            return assemble(cfg, "on_policy", folder, layout, functools.partial(world, cfg, layout), env, parts).fit()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
