@@ -1,10 +1,13 @@
 """The handler's table (issue 16): train seeds of the handler recipe, score each final policy with the handler,
 and the baseline: a policy trained without a handler, evaluated with one.
 
-    python benchmarks/handler.py [--seeds 3] [--episodes 100] [--out runs/handler]
+    python benchmarks/handler.py [--seeds 3] [--episodes 100] [--out runs/handler] [--warmup-frames 300000]
         [--baseline runs/ppo_dynamic_s0 ...] [--recipe recipes/ppo_handler.py] [--set key=value ...]
 
-Resumable: a seed whose run finished (``summary.json``) is kept, one with a checkpoint is resumed, one without is
+Each seed trains in two stages (recipes/ppo_handler.py says why): ``<recipe>_s<seed>_warmup``, the recipe with the
+handler's reward terms at 0 for ``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the recipe (its
+handler-aware reward) from the warm-up's final weights (``init_from``); ``--warmup-frames 0``: one stage.
+Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint is resumed, one without is
 started again; evaluations already written are read back (``<run>/eval/handler_benchmark.json``, and
 ``<out>/baseline.json``). Each run's final policy (``last.pt``) plays ``--episodes`` greedy episodes of its own
 maze (built-in ``dynamic``) from the fixed start with the handler (``guidedog eval``'s function). The baseline
@@ -88,13 +91,21 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline", nargs="*", default=["runs/ppo_dynamic_s0"],
                         help="runs trained without a handler, evaluated with one (none: no baseline rows)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every run")
+    parser.add_argument("--warmup-frames", type=int, default=300_000,
+                        help="macro-steps of the first stage, without the handler's reward terms (0: none)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     name = Path(args.recipe).stem
     rows: dict[str, list[dict]] = {}
     for seed in range(args.seeds):
         run_dir = out / f"{name}_s{seed}"
-        train(args.recipe, run_dir, seed, args.set)
+        start = []
+        if args.warmup_frames > 0:
+            warmup = out / f"{name}_s{seed}_warmup"
+            train(args.recipe, warmup, seed, [*args.set, "handler_collision_reward=0", "handler_clearance_reward=0",
+                                              "handler_tension_reward=0", f"total_frames={args.warmup_frames}"])
+            start = [f"init_from={warmup}"]
+        train(args.recipe, run_dir, seed, [*args.set, *start])
         result = cached(run_dir / "eval" / "handler_benchmark.json", f"last_{args.episodes}",
                         lambda run_dir=run_dir: evaluate_run(run_dir, "last", args.episodes))
         rows.setdefault(f"{name} (handler on, handler-aware reward)", []).append(result)

@@ -2,17 +2,22 @@
 that minds the handler, composed from the library's parts as recipes/ppo_dynamic.py is.
 
     python recipes/ppo_handler.py [key=value ...]                 # --help lists every key; handler_side=right too
-    python recipes/ppo_handler.py resume=runs/ppo_dynamic_s0_handler total_frames=800000
+    python recipes/ppo_handler.py handler_collision_reward=0 handler_clearance_reward=0 run_dir=runs/warmup
+    python recipes/ppo_handler.py init_from=runs/warmup           # then the handler-aware reward, from its weights
     guidedog eval runs/ppo_dynamic_s0_handler episodes=100        # team success of the final policy
-    python benchmarks/handler.py                                  # 3 seeds, the issue's table (docs/handler.md)
+    python benchmarks/handler.py                                  # both stages for 3 seeds: the issue's table
 
 What changes against ppo_dynamic: ``handler=on`` (the world gains the handler; the policy reads its position,
 velocity, harness tension and "handler collided" bit besides the thesis's keys), and two reward terms for it
-(:class:`~guidedog.envs.transforms.HandlerReward`): -1 for each macro the handler touches a wall or a pedestrian,
-as the dog's own collision costs, and clearance shaping, -2 per metre the handler's clearance falls short of
-0.3 m, paid before it touches anything (at 0.1 m: -0.4 a macro, five macros' progress). Everything else is
-ppo_dynamic's (progress shaping, the free-cell start curriculum) but 500k macro-steps, not 300k: the task is
-harder (about 25 minutes on 2 cores).
+(:class:`~guidedog.envs.transforms.HandlerReward`): -0.5 for each macro the handler touches a wall or a pedestrian,
+and clearance shaping, -1 per metre the handler's clearance falls short of 0.15 m, paid before it touches
+anything. Everything else is ppo_dynamic's (progress shaping, the free-cell start curriculum, 300k macro-steps).
+
+Why two stages: from scratch, the handler's penalties stop the dog before it learns to walk. A random dog jams
+its handler against walls ~150 macros an episode, and standing still is the only safe thing (measured on the
+fast body, 600k frames: with -1 / -2 per metre, and with -0.2 / -0.5, the greedy policy waited out every
+episode). The same PPO with the terms at 0 learnt the maze with the handler in tow (100% success, 26 handler
+collisions an episode), and a fine-tune from it with the terms on halved those collisions (docs/handler.md).
 """
 
 import functools
@@ -33,8 +38,8 @@ from guidedog.modules import make_actor_critic
 from guidedog.training import assemble, config_from_cli, open_folder
 from guidedog.training.envs import uses_curriculum, world_options
 
-DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collision_reward=-1.0,
-                handler_clearance_reward=-2.0, handler_clearance_margin=0.3, total_frames=500_000)
+DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collision_reward=-0.5,
+                handler_clearance_reward=-1.0, handler_clearance_margin=0.15)
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):

@@ -106,7 +106,7 @@ def test_the_recipe_composes_the_same_run_as_train_and_resumes(tmp_path):
     final = summary["final_greedy_eval"]
     assert 0.0 <= final["team_success_rate"] <= final["success_rate"] <= 1.0 and "handler_collisions" in final
     saved = json.loads((tmp_path / "recipe" / "config.json").read_text())
-    assert saved["handler"] is True and saved["handler_clearance_reward"] == -2.0
+    assert saved["handler"] is True and saved["handler_clearance_reward"] == -1.0
     assert list(saved["observation_keys"])[-4:] == list(HANDLER_OBSERVATION_KEYS)
     again = recipe.main([f"resume={tmp_path / 'recipe'}", "total_frames=384"])
     assert again.frames >= 384
@@ -146,8 +146,8 @@ def test_handler_off_for_a_policy_that_observes_the_handler_is_a_one_line_error(
 def test_the_benchmark_trains_evaluates_and_tables_at_tiny_size(plain_run, tmp_path, monkeypatch):
     out = tmp_path / "bench"
     tiny = [k for k in TINY if not k.startswith("curriculum")]
-    args = ["--seeds", "1", "--episodes", "2", "--out", str(out), "--baseline", str(plain_run),
-            "--recipe", str(ROOT / "recipes" / "ppo_handler.py"), "--set", *tiny]
+    args = ["--seeds", "1", "--episodes", "2", "--out", str(out), "--baseline", str(plain_run), "--warmup-frames",
+            "128", "--recipe", str(ROOT / "recipes" / "ppo_handler.py"), "--set", *tiny]
     monkeypatch.setenv("PYTHONPATH", str(ROOT))  # the recipe's process imports this checkout
     bench = runpy.run_path(str(ROOT / "benchmarks" / "handler.py"))
     assert bench["main"](args) == 0
@@ -156,6 +156,9 @@ def test_the_benchmark_trains_evaluates_and_tables_at_tiny_size(plain_run, tmp_p
     cached = json.loads((out / "ppo_handler_s0" / "eval" / "handler_benchmark.json").read_text())
     assert cached["last_2"]["episodes"] == 2 and "team_success_rate" in cached["last_2"]
     assert len(json.loads((out / "baseline.json").read_text())) == 2  # with and without the handler
+    warmup = json.loads((out / "ppo_handler_s0_warmup" / "config.json").read_text())
+    assert warmup["handler_collision_reward"] == 0 and warmup["total_frames"] == 128
+    assert json.loads((out / "ppo_handler_s0" / "config.json").read_text())["init_from"].endswith("_warmup")
     stamp = (out / "baseline.json").stat().st_mtime_ns
     assert bench["main"](args) == 0  # resumable: the finished run and its evaluations are read back
     assert (out / "baseline.json").stat().st_mtime_ns == stamp

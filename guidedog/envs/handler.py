@@ -16,7 +16,7 @@ batched simulator, set once per macro like the pedestrians' commands):
   turn. The handle is rigid in length and pivots where it meets the harness: its end lies ``handler_length``
   from the dog along the line to the handler, turned toward the handler's side of the dog (``handler_side``:
   behind, left or right, 45 degrees behind abeam) by up to ``handler_side_rate`` radians per metre the dog
-  walks. So a turn in place leaves the handler where it stands, and a walk pulls it in behind, cutting corners
+  walks forward. So a turn in place leaves the handler where it stands, and a walk pulls it in behind, cutting corners
   as a towed body does.
 - **Taut or slack** (Xiao et al. 2021): the harness is a MuJoCo spatial tendon from the dog's IMU site to the
   handler, a spring with a dead band: slack up to ``handler_length``, beyond it a pull of
@@ -49,6 +49,7 @@ HANDLER_MASS = 70.0
 HANDLER_FORCE = 400.0  # N: the actuators' force limit (a pedestrian's)
 GAP_CUTOFF = 1.0  # m: the distance sensors report surface gaps up to this (farther reads as this)
 PATH_STEP = 0.25  # m: the handler's path is measured between points this far apart (finer: the gait's jitter)
+SWING_DEADBAND = 0.01  # m a macro: forward motion below this (waiting, turning in place: gait jitter) swings nothing
 PLACE_MARGIN = 0.03  # m: a reset places the handler at least this far off walls (beyond its radius)
 HANDLER_KEYS = ("handler_position", "handler_velocity", "harness_tension", "handler_clearance", "handler_step",
                 "handler_turn", *HANDLER_EVENT_KEYS)  # what the world emits with the handler on, each (B, k)
@@ -250,8 +251,10 @@ class HandlerFollower:
         dist = np.linalg.norm(away, axis=-1, keepdims=True)
         side = side_direction(yaw, cfg.handler_side)
         u = np.where(dist > 1e-6, away / np.maximum(dist, 1e-12), side)
-        # swing the handle toward the handler's side, by at most side_rate radians per metre the dog walked
-        walked = np.linalg.norm(dog_xy - self.dog_prev, axis=-1)
+        # swing the handle toward the handler's side, by at most side_rate radians per metre the dog walked forward
+        # (beyond SWING_DEADBAND a macro: a dog that waits or turns in place, its gait jittering, swings nothing)
+        forward = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+        walked = np.maximum(((dog_xy - self.dog_prev) * forward).sum(axis=-1) - SWING_DEADBAND, 0.0)
         angle = np.arctan2(u[:, 0] * side[:, 1] - u[:, 1] * side[:, 0], (u * side).sum(axis=-1))
         turn = np.clip(angle, -cfg.handler_side_rate * walked, cfg.handler_side_rate * walked)
         c, s = np.cos(turn), np.sin(turn)
