@@ -78,7 +78,7 @@ class HandlerConfig:
     handler_lag: float = 0.3
     handler_speed: float = 1.2
     handler_stiffness: float = 10.0
-    handler_side_rate: float = 2.0
+    handler_side_rate: float = 0.5
     near_miss_distance: float = 0.3
     arrival_margin: float = 0.3
 
