@@ -202,3 +202,22 @@ def test_a_bad_handler_option_is_a_one_line_error_naming_it(option, value, key):
     assert key in message and "\n" not in message
     with pytest.raises(TypeError, match="unknown world option 'handler_lenght'"):
         BatchedSimulator("simple", handler=True, handler_lenght=1.0)
+
+
+def test_the_trajectory_picture_draws_the_handler_path(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from guidedog.envs.draw import draw_layout
+
+    sim = BatchedSimulator("simple", num_envs=1, seed=0, body="fast", handler=True)
+    sim.reset()
+    dog, handler = [], []
+    for _ in range(10):
+        dog.append(sim.step(np.array([int(Macro.FORWARD)]))["gps"][0])
+        handler.append(sim.handler_positions[0])
+    ax = draw_layout(sim.layout, trajectories=[np.array(dog)], handler_trajectories=[np.array(handler)])
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    np.testing.assert_allclose(lines["handler"].get_xydata(), np.array(handler))
+    ax.figure.savefig(tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 1000

@@ -133,10 +133,11 @@ def test_eval_with_the_handler_of_a_policy_trained_without_it(plain_run, capsys)
     assert "team success" not in capsys.readouterr().out
 
 
-def test_handler_off_for_a_policy_that_observes_the_handler_is_a_one_line_error(tmp_path):
+def test_a_handler_run_has_media_and_handler_off_for_it_is_a_one_line_error(tmp_path):
     folder = tmp_path / "h"
     train("ppo", layout="simple", run_dir=str(folder), num_envs=2, time_limit=10, eval_episodes=1, progress=False,
-          media=False, total_frames=64, frames_per_batch=64, minibatch_size=32, epochs=1, handler=True)
+          media=True, total_frames=64, frames_per_batch=64, minibatch_size=32, epochs=1, handler=True)
+    assert (folder / "trajectory.png").stat().st_size > 1000 and (folder / "greedy.gif").is_file()  # both paths
     out = subprocess.run([sys.executable, "-m", "guidedog.cli", "eval", str(folder), "handler=off"],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 1 and out.stderr.strip().splitlines()[-1].startswith("error: ")
