@@ -44,10 +44,11 @@ NOT_COMPARED = ("resume", "run_dir")  # where the run lives, not what it compute
 
 def default_run_dir(cfg) -> Path:
     """``runs/<algorithm>_<layout>_s<seed>``; trained on generated mazes ``runs/<algorithm>_mazes<N>_s<seed>``, and
-    ``_fast`` after the seed for the fast body."""
+    ``_fast`` after the seed for the fast body, ``_handler`` with the handler."""
     where = f"mazes{cfg.train_mazes}" if getattr(cfg, "train_mazes", 0) else resolve_layout(cfg.layout).name
     body = "_fast" if getattr(cfg, "body", "quadruped") == "fast" else ""
-    return Path("runs") / f"{cfg.algorithm}_{where}_s{cfg.seed}{body}"
+    handler = "_handler" if getattr(cfg, "handler", False) else ""
+    return Path("runs") / f"{cfg.algorithm}_{where}_s{cfg.seed}{body}{handler}"
 
 
 def resolve_config(algorithm: Algorithm, base, overrides: dict):
@@ -124,7 +125,8 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
     info = {"algorithm": cfg.algorithm, "layout": layout.name, "seed": cfg.seed}
     media_env = functools.partial(world, 1, cfg.seed + EVAL_SEED_OFFSET, False) if cfg.media else None
     hooks += [
-        RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length),
+        RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length,
+                    handler=getattr(cfg, "handler", False)),
         ProgressHook(f"{cfg.algorithm} {layout.name}", enabled=cfg.progress),
         EvaluationHook(eval_env, parts.greedy, cfg.eval_episodes, cfg.eval_every, route_length,
                        folder.path / "evaluations.csv"),
