@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -28,6 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
+from guidedog.analysis.processes import train_recipe  # noqa: E402
 from guidedog.envs import Macro, mazes  # noqa: E402
 
 METRICS = ("success_rate", "collision_free_success_rate", "spl", "collisions", "fell", "median_steps_to_goal")
@@ -40,18 +39,6 @@ def bootstrap_ci(values, reps: int = 10_000, seed: int = 0) -> tuple[float, floa
         return float("nan"), float("nan"), float("nan")
     means = np.random.default_rng(seed).choice(x, size=(reps, len(x))).mean(axis=1)
     return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
-
-
-def train(recipe: str, run_dir: Path, seed: int, overrides: list[str]) -> None:
-    if (run_dir / "summary.json").is_file():
-        return
-    if (run_dir / "checkpoints" / "last.pt").is_file():
-        args = [f"resume={run_dir}"]
-    else:
-        shutil.rmtree(run_dir, ignore_errors=True)
-        args = [f"seed={seed}", f"run_dir={run_dir}", "media=false", *overrides]
-    print(f"training {run_dir} ({' '.join(args)})", flush=True)
-    subprocess.run([sys.executable, recipe, *args], check=True)
 
 
 def evaluations(run_dir: Path, count: int, bodies: list[str], episodes: int = 100) -> dict[str, dict]:
@@ -137,7 +124,7 @@ def main(argv=None) -> int:
     rows: dict[str, list[dict]] = {}
     for seed in range(args.seeds):
         run_dir = out / f"{name}_s{seed}"
-        train(args.recipe, run_dir, seed, args.set)
+        train_recipe(args.recipe, run_dir, seed, args.set)
         for row, metrics in evaluations(run_dir, args.mazes, args.bodies, args.episodes).items():
             rows.setdefault(f"{name}: {row}", []).append(metrics)
     if not args.no_references:

@@ -24,30 +24,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from guidedog.analysis.processes import train_recipe  # noqa: E402
 from guidedog.analysis.statistics import iqm_ci  # noqa: E402
 from guidedog.training.evaluation import evaluate_run  # noqa: E402
 
 METRICS = ("success_rate", "collision_free_success_rate", "team_success_rate", "handler_collisions", "near_misses",
            "handler_min_clearance", "handler_smoothness", "peak_tension")
-
-
-def train(recipe: str, run_dir: Path, seed: int, overrides: list[str]) -> None:
-    if (run_dir / "summary.json").is_file():
-        return
-    if (run_dir / "checkpoints" / "last.pt").is_file():
-        args = [f"resume={run_dir}"]
-    else:
-        shutil.rmtree(run_dir, ignore_errors=True)
-        args = [f"seed={seed}", f"run_dir={run_dir}", "media=false", *overrides]
-    print(f"training {run_dir} ({' '.join(args)})", flush=True)
-    subprocess.run([sys.executable, recipe, *args], check=True)
 
 
 def cached(path: Path, key: str, compute) -> dict:
@@ -102,10 +89,10 @@ def main(argv=None) -> int:
         start = []
         if args.warmup_frames > 0:
             warmup = out / f"{name}_s{seed}_warmup"
-            train(args.recipe, warmup, seed, [*args.set, "handler_collision_reward=0", "handler_clearance_reward=0",
-                                              "handler_tension_reward=0", f"total_frames={args.warmup_frames}"])
+            off = ["handler_collision_reward=0", "handler_clearance_reward=0", "handler_tension_reward=0"]
+            train_recipe(args.recipe, warmup, seed, [*args.set, *off, f"total_frames={args.warmup_frames}"])
             start = [f"init_from={warmup}"]
-        train(args.recipe, run_dir, seed, [*args.set, *start])
+        train_recipe(args.recipe, run_dir, seed, [*args.set, *start])
         result = cached(run_dir / "eval" / "handler_benchmark.json", f"last_{args.episodes}",
                         lambda run_dir=run_dir: evaluate_run(run_dir, "last", args.episodes))
         rows.setdefault(f"{name} (handler on, handler-aware reward)", []).append(result)

@@ -20,6 +20,21 @@ import traceback
 from pathlib import Path
 
 
+def train_recipe(recipe: str, run_dir: Path, seed: int, overrides: list[str]) -> None:
+    """Train ``recipe`` into ``run_dir`` in a fresh interpreter, resumably, as the benchmarks do: a run that
+    finished (``summary.json``) is kept, one with a checkpoint resumed, one without started again."""
+    run_dir = Path(run_dir)
+    if (run_dir / "summary.json").is_file():
+        return
+    if (run_dir / "checkpoints" / "last.pt").is_file():
+        args = [f"resume={run_dir}"]
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        args = [f"seed={seed}", f"run_dir={run_dir}", "media=false", *overrides]
+    print(f"training {run_dir} ({' '.join(args)})", flush=True)
+    subprocess.run([sys.executable, recipe, *args], check=True)
+
+
 def _child(algorithm: str, args: list[str], run_dir: str) -> None:
     """One run in a fresh process (stdout/stderr already go to train.log): one torch thread, the traceback to
     error.txt on failure."""

@@ -302,6 +302,9 @@ class WallTree:
     levels: list[tuple[np.ndarray, np.ndarray]]  # per depth, deepest first: inner node ids (m,), children (m, 2)
     rotation: np.ndarray  # (3, 3) the inertial frame's axes in the body frame (columns)
     offset: np.ndarray  # (3,) the inertial frame's origin in the body frame
+    root: int  # the root node id
+    kids: dict[int, tuple[int, int]]  # inner node -> its two children
+    size: dict[int, int]  # node -> how many leaves lie under it
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel, body: int) -> WallTree:
@@ -314,14 +317,13 @@ class WallTree:
                   for d in sorted(set(depth[inner].tolist()), reverse=True)]
         rotation = np.zeros(9)
         mujoco.mju_quat2Mat(rotation, model.body_iquat[body])
-        tree = cls(nodes[~inner], geoms[~inner], levels, rotation.reshape(3, 3), model.body_ipos[body].copy())
-        tree.root, tree.kids = int(first), {int(n): (int(a), int(b)) for n, (a, b) in zip(nodes, children) if a >= 0}
-        tree.leaf_of = {int(n): int(g) for n, g in zip(nodes[~inner], geoms[~inner])}
-        tree.size = dict.fromkeys(tree.leaf_of, 1)  # leaves under each node, counted from the deepest level up
+        kids = {int(n): (int(a), int(b)) for n, (a, b) in zip(nodes[inner], children[inner])}
+        size = dict.fromkeys(nodes[~inner].tolist(), 1)  # leaves under each node, counted from the deepest level up
         for level_nodes, level_children in levels:
             for n, (a, b) in zip(level_nodes, level_children):
-                tree.size[int(n)] = tree.size[int(a)] + tree.size[int(b)]
-        return tree
+                size[int(n)] = size[int(a)] + size[int(b)]
+        return cls(nodes[~inner], geoms[~inner], levels, rotation.reshape(3, 3), model.body_ipos[body].copy(),
+                   int(first), kids, size)
 
     def assign(self, centres: np.ndarray) -> dict[int, int]:
         """Which box (an index into ``centres`` (n, 2), or -1 for none) each leaf geom holds: split at every node
@@ -331,9 +333,11 @@ class WallTree:
         shape allows, whatever the pool's size."""
         out: dict[int, int] = {}
 
+        leaf_of = dict(zip(self.leaves.tolist(), self.leaf_geoms.tolist()))
+
         def place(node: int, members: np.ndarray) -> None:
-            if node in self.leaf_of:
-                out[self.leaf_of[node]] = int(members[0]) if len(members) else -1
+            if node in leaf_of:
+                out[leaf_of[node]] = int(members[0]) if len(members) else -1
                 return
             left, right = self.kids[node]
             if len(members) > 1:
