@@ -18,6 +18,7 @@ import heapq
 import re
 from collections import deque
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -348,26 +349,25 @@ class Layout:
         layout's own start to its own goal is cached (every episode on a maze asks for it).
         """
         if start is None and goal is None:
-            cache = self.__dict__.setdefault("_route", [])
-            if not cache:
-                cache.append(self._a_star(self.start, self.goal))
-            return list(cache[0])
+            return list(self._route)
         start = tuple(start) if start is not None else self.start
         goal = tuple(goal) if goal is not None else self.goal
         return self._a_star(start, goal)
 
-    def wall_boxes(self) -> list[tuple[int, int, int, int]]:
-        """:func:`wall_boxes` of this layout's walls, cached: a wall pool places them at every switch to it."""
-        cache = self.__dict__.setdefault("_wall_boxes", [])
-        if not cache:
-            cache.append(wall_boxes(self.walls))
-        return list(cache[0])
+    @cached_property
+    def wall_boxes(self) -> tuple[tuple[int, int, int, int], ...]:
+        """:func:`wall_boxes` of this layout's walls, once: a wall pool places them at every switch to it."""
+        return tuple(wall_boxes(self.walls))
+
+    @cached_property
+    def _route(self) -> tuple[Cell, ...]:
+        return tuple(self._a_star(self.start, self.goal))
 
     def share_route(self, other: Layout) -> None:
-        """Take ``other``'s cached A* route if it has one and the same walls, start and goal (so the same route)."""
-        route = other.__dict__.get("_route")
-        if route and other.start == self.start and other.goal == self.goal and np.array_equal(other.walls, self.walls):
-            self.__dict__["_route"] = list(route)
+        """Take ``other``'s A* route if it found it and has the same walls, start and goal (so the same route)."""
+        if "_route" in other.__dict__ and (other.start, other.goal) == (self.start, self.goal) and \
+                np.array_equal(other.walls, self.walls):
+            self.__dict__["_route"] = other._route
 
     def _a_star(self, start: Cell, goal: Cell) -> list[Cell]:
         self._check_cell(start, "path start")

@@ -256,7 +256,7 @@ class MazeSource:
         self.first = drawn[0]
         most = max(len(m.pedestrians) for m in drawn)
         self.max_pedestrians = most if max_pedestrians is None else int(max_pedestrians)
-        most = max(len(m.wall_boxes()) for m in drawn)
+        most = max(len(m.wall_boxes) for m in drawn)
         if max_wall_boxes is None:
             max_wall_boxes = most if self.stream is None else max(most, STREAM_WALL_BOXES)
         self.max_wall_boxes = int(max_wall_boxes)
@@ -272,7 +272,7 @@ class MazeSource:
         if len(maze.pedestrians) > self.max_pedestrians:
             raise ValueError(f"maze {maze.name!r} has {len(maze.pedestrians)} pedestrians, more than the pool of "
                              f"{self.max_pedestrians} pedestrian bodies: raise max_pedestrians")
-        boxes = len(maze.wall_boxes())
+        boxes = len(maze.wall_boxes)
         if boxes > self.max_wall_boxes:
             raise ValueError(f"maze {maze.name!r} needs {boxes} wall boxes, more than the pool of "
                              f"{self.max_wall_boxes}: raise max_wall_boxes")
@@ -363,13 +363,13 @@ class WallTree:
 
 def switch_pool(fields: dict[str, np.ndarray], index: WorldIndex, layout: Layout, active: np.ndarray) -> None:
     """Set one simulation of a pool world to a maze: ``fields`` are its writable ``POOL_GEOM_FIELDS`` (a row of
-    ``Batch.expand``'s, or a model's own), ``layout`` the maze whose merged wall boxes (:meth:`Layout.wall_boxes`) the
+    ``Batch.expand``'s, or a model's own), ``layout`` the maze whose merged wall boxes (:attr:`Layout.wall_boxes`) the
     pool's boxes become (placed on the tree's leaves by :meth:`WallTree.assign`), ``active`` (P,) the pedestrian
     bodies in use. Off (the pool's other boxes, parked pedestrians): no contacts, a group the LiDAR does not see,
     transparent; an unused box is also parked small under the floor (``PARKED_BOX``). The boxes' bounding
     volumes (their own and the body's tree) are refitted, so MuJoCo's collision culling and ray casts stay
     exact."""
-    boxes = layout.wall_boxes()
+    boxes = layout.wall_boxes
     ids = index.wall_boxes
     if len(boxes) > len(ids):
         raise ValueError(f"maze {layout.name!r} needs {len(boxes)} wall boxes, more than the pool's {len(ids)}: "
