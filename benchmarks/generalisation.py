@@ -27,18 +27,10 @@ import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
 from guidedog.analysis.processes import train_recipe  # noqa: E402
+from guidedog.analysis.statistics import bootstrap_mean_ci  # noqa: E402
 from guidedog.envs import Macro, mazes  # noqa: E402
 
 METRICS = ("success_rate", "collision_free_success_rate", "spl", "collisions", "fell", "median_steps_to_goal")
-
-
-def bootstrap_ci(values, reps: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
-    """Mean and percentile-bootstrap 95% CI of the mean over seeds (NaNs dropped; one value: a point)."""
-    x = np.asarray([v for v in values if np.isfinite(v)], dtype=float)
-    if len(x) == 0:
-        return float("nan"), float("nan"), float("nan")
-    means = np.random.default_rng(seed).choice(x, size=(reps, len(x))).mean(axis=1)
-    return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def evaluations(run_dir: Path, count: int, bodies: list[str], episodes: int = 100) -> dict[str, dict]:
@@ -101,7 +93,8 @@ def table(rows: dict[str, list[dict]]) -> str:
     for name, results in rows.items():
         cells = []
         for m in METRICS:
-            mean, lo, hi = bootstrap_ci([r.get(m, float("nan")) for r in results])
+            ci = bootstrap_mean_ci([r.get(m, float("nan")) for r in results])
+            mean, lo, hi = ci["mean"], ci["ci_low"], ci["ci_high"]
             cells.append(_fmt(m, mean) + ("" if len(results) < 2 or not np.isfinite(lo)
                                           else f" [{_fmt(m, lo)}, {_fmt(m, hi)}]"))
         lines.append(f"| {name} | {len(results)} | " + " | ".join(cells) + " |")

@@ -207,6 +207,19 @@ def describe(x: Sequence[float], confidence: float = 0.95) -> dict[str, float]:
     return {"n": n, "mean": mean, "sd": sd, "ci_low": float(low), "ci_high": float(high)}
 
 
+def bootstrap_mean_ci(x: Sequence[float], reps: int = 10_000, seed: int = 0,
+                      confidence: float = 0.95) -> dict[str, float]:
+    """Mean across seeds with a percentile-bootstrap CI of the mean (NaNs dropped; one value: a zero-width CI,
+    none: NaN). For the benchmarks' few-seed tables, where a t interval's normality is a guess."""
+    x = np.asarray(x, dtype=float).ravel()
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {"n": 0, "mean": math.nan, "ci_low": math.nan, "ci_high": math.nan}
+    means = x[np.random.default_rng(seed).integers(0, len(x), size=(reps, len(x)))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return {"n": len(x), "mean": float(x.mean()), "ci_low": float(lo), "ci_high": float(hi)}
+
+
 def iqm(x: Sequence[float]) -> float:
     """Interquartile mean: the mean of the middle 50% (``trim_mean(x, 0.25)``), robust to an outlier seed."""
     x = np.asarray(x, dtype=float).ravel()
