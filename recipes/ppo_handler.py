@@ -39,7 +39,8 @@ from guidedog.training import assemble, config_from_cli, open_folder
 from guidedog.training.envs import uses_curriculum, world_options
 
 DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collision_reward=-0.5,
-                handler_clearance_reward=-1.0, handler_clearance_margin=0.15)
+                handler_clearance_reward=-1.0, handler_clearance_margin=0.15,
+                lr_end=0.0)  # measured so (docs/handler.md); ppo's default now ends at 1e-4
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):

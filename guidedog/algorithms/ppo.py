@@ -32,7 +32,8 @@ class PPOConfig(NavigationConfig):
     gae_lambda: float = option(0.95, "GAE lambda", minimum=0, maximum=1)
     lr: float = option(3e-4, "Adam learning rate at frame 0 (annealed linearly to lr_end)",
                        minimum=0, maximum=1)
-    lr_end: float = option(0.0, "learning rate at total_frames")
+    lr_end: float = option(1e-4, "learning rate at total_frames: not 0, so the policy keeps improving to the end "
+                                 "(annealed to 0, `simple` seed 1's greedy policy lost the maze after 154k frames)")
     shared: tuple[int, ...] = option((128,), "shared trunk sizes", minimum=1)
     actor_hidden: tuple[int, ...] = option((64,), "actor head hidden sizes", minimum=1)
     critic_hidden: tuple[int, ...] = option((64,), "critic head hidden sizes", minimum=1)
