@@ -30,7 +30,8 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def plot_training(records_path: str | Path, out_dir: str | Path, window: int = 50) -> list[Path]:
-    """Reward, steps (goal-reached marked), success rate and collisions per episode; PNG files written."""
+    """Reward, steps (goal-reached marked), success and collision-free success rates, and collisions per episode;
+    PNG files written."""
     rec = read_columns(records_path)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -42,7 +43,7 @@ def plot_training(records_path: str | Path, out_dir: str | Path, window: int = 5
     figures = {
         "reward": ("return per episode", rec["return"], None),
         "steps": ("steps per episode (stars: goal reached)", rec["steps"], success),
-        "success": (f"success rate (moving {window} episodes)", success.astype(float), None),
+        "success": (f"success rate (moving {window} episodes; dashed: collision-free)", success.astype(float), None),
         "collisions": ("collisions per episode", rec["collisions"], None),
     }
     written = []
@@ -52,6 +53,9 @@ def plot_training(records_path: str | Path, out_dir: str | Path, window: int = 5
         if name != "success":
             ax.plot(ep, values, color="tab:blue", alpha=0.25, lw=0.8, label="raw")
         ax.plot(ep, smooth(values, window), color="tab:blue", lw=1.8, label=f"mean of {window}")
+        if name == "success":  # a collision is a failure for a guide dog: shown beside every success rate
+            free = (success & (rec["collisions"] == 0)).astype(float)
+            ax.plot(ep, smooth(free, window), color="tab:red", lw=1.4, ls="--", label="collision-free")
         if marks is not None and marks.any():
             ax.scatter(ep[marks], values[marks], marker="*", color="tab:green", s=18, label="goal reached",
                        zorder=3)
