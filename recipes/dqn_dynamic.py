@@ -13,7 +13,7 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from guidedog.algorithms.common import reward_transform
+from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.dqn import DQNConfig
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.envs import make_env, resolve_layout
@@ -53,13 +53,18 @@ def main(argv):
             1, cfg.target_update * cfg.updates_per_batch // cfg.frames_per_batch))
         optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
 
+        def schedules(frames):  # the learning rate, linear from lr to lr_end over the run
+            for group in optimizer.param_groups:
+                group["lr"] = linear(cfg.lr, cfg.lr_end, frames, cfg.total_frames)
+            return {"epsilon": float(explore.eps), "lr": optimizer.param_groups[0]["lr"]}
+
         # replay: the trainer's off-policy updater keeps a buffer of replay_size transitions of these keys
         parts = OffPolicyParts(
             policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
             modules={"loss": loss, "explore": explore}, frames_per_batch=cfg.frames_per_batch, optimizer=optimizer,
             target_updater=target, exploration=explore, replay_size=cfg.replay_size, batch_size=cfg.batch_size,
             updates_per_batch=cfg.updates_per_batch, learning_starts=cfg.learning_starts,
-            schedules=lambda frames: {"epsilon": float(explore.eps), "lr": cfg.lr}, replay_keys=list(loss.in_keys))
+            schedules=schedules, replay_keys=list(loss.in_keys))
 
         # the library's trainer: collector, curriculum, records, progress, evaluation, checkpoints, logger, summary
         with folder:

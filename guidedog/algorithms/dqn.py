@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_transforms
+from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_transforms, linear
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
@@ -31,7 +31,8 @@ class DQNConfig(NavigationConfig):
     eval_every: int = option(25_000, "frames between greedy evaluations (the best one is kept in best.pt)",
                              minimum=0)
     gamma: float = option(0.99, "discount", minimum=0, maximum=1)
-    lr: float = option(5e-4, "Adam learning rate", minimum=0, maximum=1)
+    lr: float = option(5e-4, "Adam learning rate at frame 0 (linear to lr_end at total_frames)", minimum=0, maximum=1)
+    lr_end: float = option(5e-4, "Adam learning rate at total_frames", minimum=0, maximum=1)
     hidden: tuple[int, ...] = option((256, 256), "Q-network hidden sizes; the thesis-sized net is (256, 512, 256)",
                                      minimum=1)
     replay_size: int = option(200_000, "replay buffer capacity (transitions)")
@@ -71,7 +72,10 @@ def build(cfg: DQNConfig, env) -> OffPolicyParts:
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
 
     def schedules(frames: int) -> dict:
-        return {"epsilon": float(explore.eps), "lr": cfg.lr}
+        lr = linear(cfg.lr, cfg.lr_end, frames, cfg.total_frames)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        return {"epsilon": float(explore.eps), "lr": lr}
 
     return OffPolicyParts(
         policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
