@@ -1,5 +1,5 @@
-"""TensorDict modules: the Q-table, the thesis's Q-network and actor-critic, and the hybrid Q-table + residual,
-ready for TorchRL losses."""
+"""TensorDict modules: the Q-table, the thesis's Q-network and actor-critic, its recurrent (LSTM) variant, and the
+hybrid Q-table + residual, ready for TorchRL losses."""
 
 from guidedog.modules.hybrid_q import BoundedResidual, HybridQ, SelectFeatures, distance_prior, make_residual
 from guidedog.modules.networks import (
@@ -12,7 +12,15 @@ from guidedog.modules.networks import (
     make_q_network,
 )
 from guidedog.modules.qtable import QTable
+from guidedog.modules.recurrent import (
+    LSTM_HIDDEN,
+    RECURRENT_KEYS,
+    lstm_of,
+    make_recurrent_actor_critic,
+    recurrent_transforms,
+)
 
-__all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "BoundedResidual", "HybridQ", "QTable",
-           "SelectFeatures", "count_parameters", "distance_prior", "make_actor_critic", "make_q_network",
-           "make_residual"]
+__all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "LSTM_HIDDEN", "RECURRENT_KEYS",
+           "BoundedResidual", "HybridQ", "QTable", "SelectFeatures", "count_parameters", "distance_prior", "lstm_of",
+           "make_actor_critic", "make_q_network", "make_recurrent_actor_critic", "make_residual",
+           "recurrent_transforms"]
