@@ -41,7 +41,12 @@ class OffPolicyParts:
 
 @dataclass
 class OnPolicyParts:
-    """Parts for the on-policy loop (collect -> advantages -> epochs of minibatch updates)."""
+    """Parts for the on-policy loop (collect -> advantages -> epochs of minibatch updates).
+
+    ``recurrent``: the policy and value nets hold a recurrent state (TorchRL's LSTMModule), so advantages and
+    losses run in recurrent mode over whole time sequences, and minibatches are sub-envs' rows of the batch
+    (``minibatch_size`` frames' worth of them, at least one), not shuffled single frames.
+    """
 
     policy: nn.Module
     greedy: nn.Module
@@ -55,3 +60,4 @@ class OnPolicyParts:
     grad_clip: float | None = 0.5
     schedules: Callable[[int], dict] | None = None
     extra_state: dict = field(default_factory=dict)
+    recurrent: bool = False

@@ -8,6 +8,7 @@ the batch is counted) and ``update(batch, frames) -> metrics``.
 from __future__ import annotations
 
 import torch
+from torchrl.modules import set_recurrent_mode
 
 from guidedog.algorithms.parts import OffPolicyParts, OnPolicyParts
 from guidedog.collectors import make_replay_buffer
@@ -60,14 +61,22 @@ class OnPolicyUpdater:
         count = 0
         for _ in range(parts.epochs):
             for idx in torch.randperm(flat.numel()).split(parts.minibatch_size):
-                loss_td = parts.loss(flat[idx])
-                total = sum(v for k, v in loss_td.items() if k.startswith("loss"))
-                if not _apply(parts.optimizer, total, parts.grad_clip):
-                    self.skipped += 1
-                    continue
-                for k, v in loss_td.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
-                count += 1
+                count += self._minibatch(flat[idx], sums)
+        return self._metrics(sums, count)
+
+    def _minibatch(self, minibatch, sums: dict) -> int:
+        """One gradient step on ``minibatch``, its loss terms added to ``sums``; 1 if it was taken, else 0."""
+        parts = self.parts
+        loss_td = parts.loss(minibatch)
+        total = sum(v for k, v in loss_td.items() if k.startswith("loss"))
+        if not _apply(parts.optimizer, total, parts.grad_clip):
+            self.skipped += 1
+            return 0
+        for k, v in loss_td.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
+        return 1
+
+    def _metrics(self, sums: dict, count: int) -> dict:
         metrics = {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
         self.entropy = metrics.get("train/entropy", self.entropy)
         metrics["train/skipped_updates"] = self.skipped
@@ -79,6 +88,37 @@ class OnPolicyUpdater:
     def load_state_dict(self, state: dict) -> None:
         self.entropy = state.get("entropy")
         self.skipped = int(state.get("skipped", 0))
+
+
+class RecurrentOnPolicyUpdater(OnPolicyUpdater):
+    """PPO for a recurrent policy: GAE and the loss in TorchRL's recurrent mode over whole time sequences.
+
+    Shuffling single frames would cut every step off the memory it was acted with (and TorchRL's losses always
+    run in recurrent mode: a shuffled 1-D minibatch would be read as one sequence). The ``[..., T]`` batch
+    becomes rows of ``T`` steps (one sub-env's stretch of the batch each; ``[W, N, T]`` from several workers is
+    ``W * N`` rows); each epoch shuffles the rows into minibatches of ``max(1, minibatch_size // T)`` rows. In
+    recurrent mode the LSTM starts every row from the state stored at its first step (what the collector carried
+    in from the previous batch: the episode's memory so far, under the weights that acted) and restarts from the
+    stored zeros wherever ``is_init`` marks an episode's first step inside the row, so it recomputes exactly
+    what collection computed step by step, as long as the weights are the same; gradients flow back through
+    time within a row. GAE (which does not set the mode itself) runs the value net the same way over the whole
+    batch, and over its "next" observations from the states after each step.
+    """
+
+    def update(self, batch, frames: int) -> dict:
+        parts = self.parts
+        steps = batch.shape[-1]
+        with set_recurrent_mode(True):
+            with torch.no_grad():
+                parts.advantage(batch)
+            rows = batch.reshape(-1, steps)
+            per_minibatch = max(1, parts.minibatch_size // steps)
+            sums: dict[str, float] = {}
+            count = 0
+            for _ in range(parts.epochs):
+                for idx in torch.randperm(rows.shape[0]).split(per_minibatch):
+                    count += self._minibatch(rows[idx], sums)
+        return self._metrics(sums, count)
 
 
 class OffPolicyUpdater:
@@ -149,8 +189,11 @@ class OffPolicyUpdater:
 
 
 def make_updater(family: str, parts):
-    """The updater of an algorithm family ("on_policy" | "off_policy")."""
+    """The updater of an algorithm family ("on_policy" | "off_policy"; on-policy parts marked ``recurrent`` get
+    :class:`RecurrentOnPolicyUpdater`)."""
     updaters = {"on_policy": OnPolicyUpdater, "off_policy": OffPolicyUpdater}
     if family not in updaters:
         raise ValueError(f"unknown algorithm family {family!r}; known: {sorted(updaters)}")
+    if family == "on_policy" and getattr(parts, "recurrent", False):
+        return RecurrentOnPolicyUpdater(parts)
     return updaters[family](parts)
