@@ -6,6 +6,7 @@
 
 import functools
 import sys
+from pathlib import Path
 
 import torch
 from torchrl.envs import Compose, TransformedEnv
@@ -15,6 +16,7 @@ from torchrl.objectives.value import GAE
 from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.ppo import PPOConfig
+from guidedog.config import ConfigError
 from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
@@ -34,6 +36,9 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
 def main(argv):
     cfg = config_from_cli(PPOConfig(algorithm="ppo", layout="dynamic"), argv)  # resume= reads the saved config
     with one_line_errors():
+        if cfg.recurrent:  # this recipe builds the feed-forward network itself: refuse rather than ignore the key
+            raise ConfigError(f"config key 'recurrent': {Path(__file__).name} composes the feed-forward PPO; train "
+                              "recurrent=lstm with `guidedog train ppo` or recipes/ppo_generalise.py")
         layout = resolve_layout(cfg.layout)
         folder = open_folder(cfg)  # runs/<algorithm>_<layout>_s<seed>, locked until the run ends
         torch.manual_seed(cfg.seed)

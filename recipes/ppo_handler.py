@@ -22,6 +22,7 @@ collisions an episode), and a fine-tune from it with the terms on halved those c
 
 import functools
 import sys
+from pathlib import Path
 
 import torch
 from torchrl.envs import Compose, TransformedEnv
@@ -31,6 +32,7 @@ from torchrl.objectives.value import GAE
 from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.ppo import PPOConfig
+from guidedog.config import ConfigError
 from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import EpisodeStatistics, FlatObservation, HandlerReward
 from guidedog.errors import one_line_errors
@@ -58,6 +60,9 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
 def main(argv):
     cfg = config_from_cli(PPOConfig(**DEFAULTS), argv)  # resume= reads the saved config
     with one_line_errors():
+        if cfg.recurrent:  # this recipe builds the feed-forward network itself: refuse rather than ignore the key
+            raise ConfigError(f"config key 'recurrent': {Path(__file__).name} composes the feed-forward PPO; train "
+                              "recurrent=lstm with `guidedog train ppo` or recipes/ppo_generalise.py")
         layout = resolve_layout(cfg.layout)
         folder = open_folder(cfg)  # runs/ppo_dynamic_s<seed>_handler, locked until the run ends
         torch.manual_seed(cfg.seed)

@@ -1,4 +1,5 @@
-"""PPO (the thesis's eq. 3): TorchRL's ClipPPOLoss + GAE on a shared-trunk actor-critic."""
+"""PPO (the thesis's eq. 3): TorchRL's ClipPPOLoss + GAE on a shared-trunk actor-critic, feed-forward or (``recurrent=
+lstm``) with an LSTM after the trunk, updated on whole sub-env sequences (:mod:`guidedog.modules.recurrent`)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from torchrl.objectives.value import GAE
 from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
-from guidedog.config import option
-from guidedog.modules import make_actor_critic
+from guidedog.config import ConfigError, option
+from guidedog.modules import RECURRENT_KEYS, make_actor_critic, make_recurrent_actor_critic, recurrent_transforms
 
 
 @dataclass
@@ -45,17 +46,48 @@ class PPOConfig(NavigationConfig):
     critic_coef: float = option(0.5, "value loss weight")
     normalize_advantage: bool = option(True, "normalise advantages per minibatch")
     max_grad_norm: float = option(0.5, "gradient clipping norm")
+    recurrent: str = option("", "'' (feed-forward) | lstm: an LSTM after the shared trunk, its state carried through "
+                                "each episode and reset at its start (a memory for map_free); updates run on whole "
+                                "sub-env sequences, minibatch_size // T of them each (T: a batch's steps per sub-env)",
+                            choices=("", "lstm"))
+    recurrent_hidden: int = option(128, "recurrent=lstm: the LSTM's hidden size", minimum=1)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.recurrent and self.collector == "ray":
+            raise ConfigError("config key 'recurrent': recurrent=lstm with collector=ray is not supported (use "
+                              "collector=local, with num_workers for more processes)")
 
 
 def transforms(cfg: PPOConfig, layout) -> list:
-    return env_transforms(cfg, layout)
+    """The shared env transforms; with ``recurrent``, InitTracker and the LSTM state's primer after them, on
+    every env of the run (training, evaluations, media, ``guidedog eval``), so the greedy policy too carries its
+    state and starts each episode from zeros."""
+    out = env_transforms(cfg, layout)
+    if cfg.recurrent:
+        out += recurrent_transforms(cfg.recurrent_hidden)
+    return out
+
+
+def _model(cfg: PPOConfig, env):
+    if not cfg.recurrent:
+        return make_actor_critic(env, shared=tuple(cfg.shared), actor_hidden=tuple(cfg.actor_hidden),
+                                 critic_hidden=tuple(cfg.critic_hidden))
+    missing = [k for k in (*RECURRENT_KEYS, "is_init") if k not in env.observation_spec.keys()]
+    if missing:
+        raise ValueError(f"recurrent={cfg.recurrent}: the env lacks {', '.join(missing)}; build it with ppo's "
+                         "transforms() (InitTracker and the recurrent state's primer)")
+    return make_recurrent_actor_critic(env, shared=tuple(cfg.shared), hidden_size=cfg.recurrent_hidden,
+                                       actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden))
 
 
 def build(cfg: PPOConfig, env) -> OnPolicyParts:
-    model = make_actor_critic(env, shared=tuple(cfg.shared), actor_hidden=tuple(cfg.actor_hidden),
-                              critic_hidden=tuple(cfg.critic_hidden))
+    model = _model(cfg, env)
     actor, critic = model.get_policy_operator(), model.get_value_operator()
-    advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
+    if cfg.recurrent:  # no vmap (the LSTM splits sequences at episode starts), is_init copied onto "next"
+        advantage = GAE.for_recurrent(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
+    else:
+        advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
                        critic_coeff=cfg.critic_coef, normalize_advantage=cfg.normalize_advantage)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
@@ -70,6 +102,7 @@ def build(cfg: PPOConfig, env) -> OnPolicyParts:
         policy=actor, greedy=actor, loss=loss, advantage=advantage, modules={"actor_critic": model},
         optimizer=optimizer, frames_per_batch=cfg.frames_per_batch, epochs=cfg.epochs,
         minibatch_size=cfg.minibatch_size, grad_clip=cfg.max_grad_norm, schedules=schedules,
+        recurrent=bool(cfg.recurrent),
     )
 
 
