@@ -69,6 +69,18 @@ def test_mode_and_keys_that_disagree_are_a_one_line_error():
         get_algorithm("ppo").default_config(observation_mode="map_free", observation_keys=("gps", "lidar"))
 
 
+def test_a_mode_overrides_the_keys_another_mode_set():
+    from guidedog.config import apply_overrides
+
+    cfg = get_algorithm("ppo").default_config(observation_mode="route_hint")  # as recipes/ppo_generalise.py
+    assert apply_overrides(cfg, ["observation_mode=map_free"]).observation_keys == OBSERVATION_MODES["map_free"]
+    handler = get_algorithm("ppo").default_config(observation_mode="route_hint", handler=True)
+    assert apply_overrides(handler, ["observation_mode=map_free"]).observation_keys[:len(OBSERVATION_MODES[
+        "map_free"])] == OBSERVATION_MODES["map_free"]
+    with pytest.raises(ConfigError, match="disagree"):  # keys given by hand still disagree with a mode
+        apply_overrides(cfg, ["observation_mode=map_free", "observation_keys=[lidar,gps]"])
+
+
 def test_train_mazes_gives_each_sub_env_a_generated_training_maze():
     from guidedog.envs import mazes
     from guidedog.training.envs import training_mazes, world_options

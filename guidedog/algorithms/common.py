@@ -92,7 +92,10 @@ class NavigationConfig(RunConfig):
         keys = tuple(self.observation_keys)
         if self.observation_mode:
             preset = OBSERVATION_MODES[self.observation_mode]
-            if keys not in (DEFAULT_OBSERVATION_KEYS, preset, preset + HANDLER_OBSERVATION_KEYS):
+            # keys a mode set (a recipe's observation_mode, resolved) give way to the mode named now: `recipes/
+            # ppo_generalise.py observation_mode=map_free` overrides its route_hint; keys given by hand do not
+            from_a_mode = {k for mode in OBSERVATION_MODES.values() for k in (mode, mode + HANDLER_OBSERVATION_KEYS)}
+            if keys != DEFAULT_OBSERVATION_KEYS and keys not in from_a_mode:
                 raise ConfigError(f"config keys 'observation_mode' ({self.observation_mode}) and 'observation_keys' "
                                   f"({','.join(keys)}) disagree: give one of them")
             keys = preset
