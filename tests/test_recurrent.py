@@ -111,7 +111,8 @@ def test_the_update_shuffles_whole_sub_env_sequences():
     assert [tuple(m.shape) for m in seen] == [(2, 8)] * 4  # 16 frames // 8 steps = 2 rows, 2 minibatches, 2 epochs
     for epoch in (seen[:2], seen[2:]):  # each epoch: every sub-env's row once, whole and in time order
         rows = torch.cat([m["observation"] for m in epoch])
-        assert sorted(rows.sum((1, 2)).tolist()) == sorted(batch["observation"].sum((1, 2)).tolist())
+        which = [[i for i in range(4) if torch.equal(row, batch["observation"][i])] for row in rows]
+        assert sorted(w for (w,) in which) == [0, 1, 2, 3]
     assert metrics["train/skipped_updates"] == 0 and "train/loss_objective" in metrics
     assert any(not torch.equal(a, b) for a, b in zip(before, loss.parameters(), strict=True))
     env.close()
