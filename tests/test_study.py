@@ -378,3 +378,23 @@ def test_recipe_imports_without_side_effects_and_parses_keys(capsys):
     with pytest.raises(SystemExit):
         parse_cli(module.defaults, ["--help"])
     assert "algorithms" in capsys.readouterr().out
+
+
+def test_a_finished_run_lacking_a_key_added_since_is_kept_only_at_that_keys_default(tmp_path):
+    from guidedog.analysis.study import StudyConfig, StudyError, check_finished, plan
+
+    def runs_with(saved_edit, overrides=()):
+        runs = plan(StudyConfig(algorithms=["q"], layouts=["simple"], seeds=1, out=str(tmp_path),
+                                overrides=list(overrides)))
+        saved = json.loads(json.dumps(runs[0]["config"]))
+        saved_edit(saved)
+        runs[0]["dir"].mkdir(parents=True, exist_ok=True)
+        (runs[0]["dir"] / "config.json").write_text(json.dumps(saved))
+        (runs[0]["dir"] / "summary.json").write_text("{}")
+        return runs
+
+    check_finished(runs_with(lambda c: c.pop("pedestrian_avoidance")))  # added since, asked for at its default
+    with pytest.raises(StudyError, match="pedestrian_avoidance: None -> 'sidestep'"):
+        check_finished(runs_with(lambda c: c.pop("pedestrian_avoidance"), ["pedestrian_avoidance=sidestep"]))
+    with pytest.raises(StudyError, match="gamma: 0.5 -> 0.99"):
+        check_finished(runs_with(lambda c: c.update(gamma=0.5)))

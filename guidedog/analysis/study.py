@@ -138,9 +138,14 @@ def plan(cfg: StudyConfig) -> list[dict]:
     return runs
 
 
-def _config_differences(expected: dict, saved: dict) -> list[str]:
+def _config_differences(expected: dict, saved: dict, defaults: dict | None = None) -> list[str]:
+    """``key: saved -> expected`` for every key that differs. A key the saved config lacks is no difference when
+    the study asks for its default (``defaults``): a key added to the library since that run trained, whose
+    default keeps what the run computed, must not orphan every finished run."""
+    defaults = defaults or {}
     keys = sorted((set(expected) | set(saved)) - set(IGNORED_KEYS))
-    return [f"{k}: {saved.get(k)!r} -> {expected.get(k)!r}" for k in keys if expected.get(k) != saved.get(k)]
+    return [f"{k}: {saved.get(k)!r} -> {expected.get(k)!r}" for k in keys if expected.get(k) != saved.get(k)
+            and not (k not in saved and k in defaults and expected.get(k) == defaults[k])]
 
 
 def check_finished(runs: list[dict]) -> None:
@@ -152,7 +157,8 @@ def check_finished(runs: list[dict]) -> None:
             saved = json.loads((run["dir"] / "config.json").read_text())
         except (OSError, ValueError):
             continue
-        diff = _config_differences(json.loads(json.dumps(run["config"])), saved)
+        defaults = json.loads(json.dumps(to_dict(get_algorithm(run["algorithm"]).default_config())))
+        diff = _config_differences(json.loads(json.dumps(run["config"])), saved, defaults)
         if diff:
             raise StudyError(f"finished run {run['dir']} was trained with another config ({'; '.join(diff)}); "
                              "use another out= or delete that run folder")
