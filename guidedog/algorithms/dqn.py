@@ -32,7 +32,9 @@ class DQNConfig(NavigationConfig):
                              minimum=0)
     gamma: float = option(0.99, "discount", minimum=0, maximum=1)
     lr: float = option(5e-4, "Adam learning rate at frame 0 (linear to lr_end at total_frames)", minimum=0, maximum=1)
-    lr_end: float = option(5e-4, "Adam learning rate at total_frames", minimum=0, maximum=1)
+    lr_end: float = option(5e-5, "Adam learning rate at total_frames: a constant rate kept the greedy policy "
+                                 "flipping to the end (dynamic seed 2: final 83%; annealed to 5e-5: 98%)",
+                           minimum=0, maximum=1)
     hidden: tuple[int, ...] = option((256, 256), "Q-network hidden sizes; the thesis-sized net is (256, 512, 256)",
                                      minimum=1)
     replay_size: int = option(200_000, "replay buffer capacity (transitions)")
