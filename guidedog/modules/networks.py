@@ -91,20 +91,28 @@ def make_actor_critic(
     the thesis follows). Defaults: 278,789 parameters on the 50-dim observation (274,437 at 33 inputs, the thesis).
     """
     obs_size, num_actions = _sizes(observation_size, in_key, num_actions)
-    shared = list(shared)
-    if shared:
-        trunk = MLP(in_features=obs_size, out_features=shared[-1], num_cells=shared[:-1], activation_class=activation,
-                    activate_last_layer=True)
-        trunk_size = shared[-1]
-    else:
-        trunk, trunk_size = nn.Identity(), obs_size
+    trunk, trunk_size = shared_trunk(obs_size, shared, activation)
     common = TensorDictModule(trunk, in_keys=[in_key], out_keys=[hidden_key])
+    return with_heads(common, trunk_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation)
 
-    actor_mlp = MLP(in_features=trunk_size, out_features=num_actions, num_cells=list(actor_hidden),
+
+def shared_trunk(obs_size: int, shared: Sequence[int], activation: type[nn.Module]) -> tuple[nn.Module, int]:
+    """The actor-critic's shared MLP (activated last layer) and its output size; no layers: the identity."""
+    shared = list(shared)
+    if not shared:
+        return nn.Identity(), obs_size
+    return MLP(in_features=obs_size, out_features=shared[-1], num_cells=shared[:-1], activation_class=activation,
+               activate_last_layer=True), shared[-1]
+
+
+def with_heads(common, size: int, num_actions: int, actor_hidden: Sequence[int], critic_hidden: Sequence[int],
+               hidden_key: NestedKey, activation: type[nn.Module]) -> ActorValueOperator:
+    """``common`` (writing ``hidden_key``, ``size`` wide) with a Categorical actor head and a state-value critic
+    head on it (the actor's parameters made first, then the critic's)."""
+    actor_mlp = MLP(in_features=size, out_features=num_actions, num_cells=list(actor_hidden),
                     activation_class=activation)
-    actor_head = TensorDictModule(actor_mlp, in_keys=[hidden_key], out_keys=["logits"])
     actor = ProbabilisticActor(
-        actor_head,
+        TensorDictModule(actor_mlp, in_keys=[hidden_key], out_keys=["logits"]),
         in_keys=["logits"],
         out_keys=["action"],
         spec=Categorical(num_actions, dtype=torch.int64),
@@ -112,7 +120,7 @@ def make_actor_critic(
         return_log_prob=True,
     )
     critic = ValueOperator(
-        MLP(in_features=trunk_size, out_features=1, num_cells=list(critic_hidden), activation_class=activation),
+        MLP(in_features=size, out_features=1, num_cells=list(critic_hidden), activation_class=activation),
         in_keys=[hidden_key],
     )
     return ActorValueOperator(common, actor, critic)

@@ -18,11 +18,11 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Categorical, Unbounded
+from torchrl.data import Unbounded
 from torchrl.envs import InitTracker, TensorDictPrimer
-from torchrl.modules import MLP, ActorValueOperator, LSTMModule, ProbabilisticActor, ValueOperator
+from torchrl.modules import ActorValueOperator, LSTMModule
 
-from guidedog.modules.networks import AC_ACTOR_HIDDEN, AC_CRITIC_HIDDEN, AC_SHARED, _sizes
+from guidedog.modules.networks import AC_ACTOR_HIDDEN, AC_CRITIC_HIDDEN, AC_SHARED, _sizes, shared_trunk, with_heads
 
 __all__ = ["LSTM_HIDDEN", "RECURRENT_KEYS", "lstm_of", "make_recurrent_actor_critic", "recurrent_transforms"]
 
@@ -67,30 +67,10 @@ def make_recurrent_actor_critic(
     ``("next", key)``; the env needs :func:`recurrent_transforms` of the same ``hidden_size``. An empty ``shared``
     feeds the observation to the LSTM directly."""
     obs_size, num_actions = _sizes(observation_size, in_key, num_actions)
-    shared = list(shared)
-    if shared:
-        trunk = MLP(in_features=obs_size, out_features=shared[-1], num_cells=shared[:-1], activation_class=activation,
-                    activate_last_layer=True)
-        trunk_size = shared[-1]
-    else:
-        trunk, trunk_size = nn.Identity(), obs_size
+    trunk, trunk_size = shared_trunk(obs_size, shared, activation)
     h, c = keys
     lstm = LSTMModule(input_size=trunk_size, hidden_size=hidden_size, in_keys=["embedding", h, c],
                       out_keys=[hidden_key, ("next", h), ("next", c)])
     common = TensorDictSequential(TensorDictModule(trunk, in_keys=[in_key], out_keys=["embedding"]), lstm)
 
-    actor_mlp = MLP(in_features=hidden_size, out_features=num_actions, num_cells=list(actor_hidden),
-                    activation_class=activation)
-    actor = ProbabilisticActor(
-        TensorDictModule(actor_mlp, in_keys=[hidden_key], out_keys=["logits"]),
-        in_keys=["logits"],
-        out_keys=["action"],
-        spec=Categorical(num_actions, dtype=torch.int64),
-        distribution_class=torch.distributions.Categorical,
-        return_log_prob=True,
-    )
-    critic = ValueOperator(
-        MLP(in_features=hidden_size, out_features=1, num_cells=list(critic_hidden), activation_class=activation),
-        in_keys=[hidden_key],
-    )
-    return ActorValueOperator(common, actor, critic)
+    return with_heads(common, hidden_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation)
