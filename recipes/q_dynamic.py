@@ -42,13 +42,15 @@ def main(argv):
         env = world(cfg, layout, cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
 
         # the table (states from the grid transform's spec x macros), greedy argmax and epsilon-greedy
-        table = QTable(int(env.observation_spec["state"].space.n), int(env.action_spec.n), init=cfg.init)
+        table = QTable(int(env.observation_spec["state"].space.n), int(env.action_spec.n), init=cfg.init,
+                       visits=cfg.visit_steps)  # visits: the update count of each entry, for visit_steps
         greedy = TensorDictSequential(table, QValueModule(spec=env.action_spec_unbatched))
         explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                                 annealing_num_steps=max(cfg.eps_frames, 1))
 
         # the TD update Q += alpha (r + gamma max Q' - Q), with the step size annealed over alpha_frames
-        loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha)
+        # (visit_steps: and at least 1 / (n + 1) for an entry's (n + 1)-th update)
+        loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps)
 
         def schedules(frames):
             loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)

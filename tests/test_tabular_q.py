@@ -97,3 +97,51 @@ def test_one_hot_actions_and_custom_keys():
     assert q.table[0, 2] == 2.0
     with pytest.raises(ValueError):
         TabularQLoss(q, duplicates="max")
+
+
+@pytest.mark.parametrize("duplicates", ["sequential", "sum"])
+def test_visit_steps_make_a_pair_the_mean_of_its_targets_until_the_schedule_is_larger(duplicates):
+    q = QTable(3, 2, visits=True)
+    loss = TabularQLoss(q, gamma=0.9, alpha=0.01, visit_steps=True, duplicates=duplicates)
+    targets = [4.0, 2.0, 6.0]
+    for target in targets:  # updates 1, 2, 3 of the pair: steps 1, 1/2, 1/3 (alpha 0.01 is smaller)
+        loss(transition(0, 1, reward=target, next_state=2, terminated=True))
+    assert q.table[0, 1] == pytest.approx(sum(targets) / 3)
+    assert q.visits[0, 1] == 3 and q.visits.sum() == 3
+    # three copies in one batch after those three: they move it by 3 / (3 + 3) of the error
+    one = transition(0, 1, reward=10.0, next_state=2, terminated=True)
+    loss(torch.cat([one, one, one]))
+    assert q.table[0, 1] == pytest.approx(4.0 + 0.5 * (10.0 - 4.0))
+    assert q.visits[0, 1] == 6
+    # once the schedule's step is the larger, it is the step
+    loss.alpha = 0.5
+    loss(transition(0, 1, reward=1.0, next_state=2, terminated=True))
+    assert q.table[0, 1] == pytest.approx(7.0 + 0.5 * (1.0 - 7.0))
+    assert q.table[1:].abs().sum() == 0 and q.table[0, 0] == 0
+
+
+def test_visit_steps_counts_load_and_need_a_counting_table():
+    q = QTable(3, 2, visits=True)
+    q.visits[1, 0] = 7
+    restored = QTable(3, 2, visits=True)
+    restored.load_state_dict(q.state_dict())
+    assert restored.visits[1, 0] == 7
+    old = QTable(3, 2).init_from(torch.ones(3, 2))  # a table saved before counts existed: zero counts
+    restored.load_state_dict(old.state_dict())
+    assert restored.visits.sum() == 0 and restored.table.sum() == 6
+    assert "visits" not in QTable(3, 2).state_dict()
+    with pytest.raises(ValueError, match="visits=True"):
+        TabularQLoss(QTable(3, 2), visit_steps=True)
+
+
+def test_with_visit_steps_it_still_converges_to_q_star():
+    gamma = 0.9
+    env = ChainEnv(num_envs=16)
+    q = QTable(GOAL + 1, 2, visits=True)
+    loss = TabularQLoss(q, gamma=gamma, alpha=0.3, visit_steps=True)  # the floor changes where it converges from
+    td = env.reset()
+    for _ in range(300):
+        td = env.rand_action(td)
+        transitions, td = env.step_and_maybe_reset(td)
+        loss(transitions)
+    assert torch.allclose(q.table, q_star(gamma), atol=5e-2), q.table

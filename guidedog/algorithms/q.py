@@ -35,6 +35,9 @@ class QConfig(NavigationConfig):
     alpha: float = option(0.2, "Q-table step size at frame 0")
     alpha_end: float = option(0.02, "step size after alpha_frames")
     alpha_frames: int = option(100_000, "frames over which alpha anneals linearly")
+    visit_steps: bool = option(False, "floor each (state, action)'s step size at 1 / (its updates + 1): a pair "
+                                      "first tried late moves to its target at once instead of creeping from init "
+                                      "at alpha_end")
     eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0", minimum=0, maximum=1)
     eps_end: float = option(0.05, "epsilon after eps_frames", minimum=0, maximum=1)
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
@@ -58,11 +61,11 @@ def transforms(cfg: QConfig, layout) -> list:
 
 def build(cfg: QConfig, env) -> OffPolicyParts:
     num_states = int(env.observation_spec["state"].space.n)
-    table = QTable(num_states, int(env.action_spec.n), init=cfg.init)
+    table = QTable(num_states, int(env.action_spec.n), init=cfg.init, visits=cfg.visit_steps)
     greedy = TensorDictSequential(table, QValueModule(spec=env.action_spec_unbatched))
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
-    loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha)
+    loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps)
 
     def schedules(frames: int) -> dict:
         loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)

@@ -24,7 +24,8 @@ class QTable(TensorDictModuleBase):
 
     The table is a *buffer*, not a parameter: it is saved in ``state_dict`` and moved by
     ``.to()``, but no optimizer or target-network updater touches it (:class:`~guidedog.objectives.TabularQLoss`
-    writes it in place).
+    writes it in place). ``visits=True`` adds a second buffer, ``visits``: how many updates each entry has had,
+    which the loss's ``visit_steps`` reads (a table saved without it loads with zero counts).
 
     The state must be an integer tensor with the tensordict's batch shape (``(N,)`` from
     :class:`~guidedog.envs.GridDiscretisation`); a trailing singleton dimension is squeezed. Any batch shape works
@@ -40,6 +41,7 @@ class QTable(TensorDictModuleBase):
         out_key: NestedKey = "action_value",
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
+        visits: bool = False,
     ):
         if num_states < 1 or num_actions < 1:
             raise ValueError(f"QTable needs num_states >= 1 and num_actions >= 1, got {num_states}, {num_actions}")
@@ -47,6 +49,12 @@ class QTable(TensorDictModuleBase):
         self.in_keys = [in_key]
         self.out_keys = [out_key]
         self.register_buffer("table", torch.full((num_states, num_actions), float(init), dtype=dtype, device=device))
+        self.register_buffer("visits", torch.zeros_like(self.table) if visits else None)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        if self.visits is not None and prefix + "visits" not in state_dict:  # saved before counts existed
+            state_dict = {**state_dict, prefix + "visits": torch.zeros_like(self.visits)}
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def num_states(self) -> int:

@@ -18,22 +18,35 @@ DUPLICATES = ("sequential", "mean", "sum")  # how a pair seen k times in one bat
 
 @torch.no_grad()
 def table_step(table: torch.Tensor, state: torch.Tensor, action: torch.Tensor, delta: torch.Tensor, alpha: float,
-               duplicates: str = "sequential") -> None:
+               duplicates: str = "sequential", visits: torch.Tensor | None = None) -> None:
     """``table[state, action] += alpha * delta`` in place, a pair seen ``k`` times in the batch moving by
     ``(1 - (1 - alpha)^k) * mean(delta)`` (``"sequential"``), ``alpha * mean(delta)`` (``"mean"``) or
-    ``alpha * sum(delta)`` (``"sum"``): the semantics of :class:`TabularQLoss`, which calls it."""
+    ``alpha * sum(delta)`` (``"sum"``): the semantics of :class:`TabularQLoss`, which calls it.
+
+    With ``visits`` (the updates each pair has had so far, counted up in place) a pair's step size is at least
+    ``1 / (n + 1)`` for its ``(n + 1)``-th update: ``k`` such updates of a pair seen ``n`` times before move it by
+    ``k / (n + k)`` of the mean error (so its first updates set it to the mean of its targets), or by the
+    schedule's step, whichever is larger."""
     index = (state, action)
-    if duplicates == "sum":
+    if duplicates == "sum" and visits is None:
         table.index_put_(index, alpha * delta, accumulate=True)
         return
     total = torch.zeros_like(table).index_put_(index, delta, accumulate=True)
     count = torch.zeros_like(table).index_put_(index, torch.ones_like(delta), accumulate=True)
     seen = count > 0
-    mean_delta = total[seen] / count[seen]
-    if duplicates == "mean":
-        table[seen] += alpha * mean_delta
+    k = count[seen]
+    mean_delta = total[seen] / k
+    if duplicates == "sum":
+        step = alpha * k
+    elif duplicates == "mean":
+        step = torch.full_like(k, alpha)
     else:
-        table[seen] += (1.0 - (1.0 - alpha) ** count[seen]) * mean_delta
+        step = 1.0 - (1.0 - alpha) ** k
+    if visits is not None:
+        updates = torch.ones_like(k) if duplicates == "mean" else k  # "mean": the pair moves as if seen once
+        step = torch.maximum(step, updates / (visits[seen] + updates))
+        visits[seen] += updates
+    table[seen] += step * mean_delta
 
 
 class TabularQLoss(LossModule):
@@ -57,6 +70,10 @@ class TabularQLoss(LossModule):
       it overshoots when ``k * alpha > 1``.
 
     ``alpha`` and ``gamma`` are plain attributes: assign them between calls to follow a schedule.
+
+    ``visit_steps=True`` (the table made with ``visits=True``) floors each pair's step size at ``1 / (its updates
+    + 1)``, a per-pair Robbins-Monro step: a pair first tried late in training, when the schedule's step is small,
+    jumps to its target instead of creeping there from ``init`` (see :func:`table_step`).
     """
 
     @dataclass
@@ -73,10 +90,14 @@ class TabularQLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, qtable: QTable, gamma: float = 0.99, alpha: float = 0.1, duplicates: str = "sequential"):
+    def __init__(self, qtable: QTable, gamma: float = 0.99, alpha: float = 0.1, duplicates: str = "sequential",
+                 visit_steps: bool = False):
         super().__init__()
         if duplicates not in DUPLICATES:
             raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
+        if visit_steps and qtable.visits is None:
+            raise ValueError("visit_steps needs a table that counts its updates: QTable(..., visits=True)")
+        self.visit_steps = visit_steps
         self.qtable = qtable
         self.gamma = gamma
         self.alpha = alpha
@@ -125,7 +146,8 @@ class TabularQLoss(LossModule):
         target = reward + self.gamma * (1.0 - terminated) * bootstrap
         delta = target - table[state, action]
 
-        table_step(table, state, action, delta, self.alpha, self.duplicates)
+        table_step(table, state, action, delta, self.alpha, self.duplicates,
+                   self.qtable.visits if self.visit_steps else None)
 
         return TensorDict(
             {"loss_td": delta.pow(2).mean(), "td_error_abs_mean": delta.abs().mean()},
