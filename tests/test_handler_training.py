@@ -2,17 +2,16 @@
 success, records, the recipe, `guidedog eval RUN handler=on` of a policy trained without one, the benchmark."""
 
 import csv
-import importlib.util
 import json
 import math
 import runpy
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from scripts import ROOT, load_recipe  # tests/scripts.py
 from tensordict import TensorDict
 
 from guidedog.algorithms.ppo import PPOConfig
@@ -24,17 +23,10 @@ from guidedog.envs.transforms import EpisodeStatistics, HandlerReward
 from guidedog.training import train, train_from_cli
 from guidedog.training.envs import world_options
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "media=false", "total_frames=256",
         "frames_per_batch=128", "minibatch_size=64", "epochs=1", "curriculum_start=0.9", "curriculum_end=0.5",
         "curriculum_frames=100"]
 
-
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def rows(path):

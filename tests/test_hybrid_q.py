@@ -1,11 +1,9 @@
 """Hybrid Q-learning: the module, the loss (by hand and against Q* of a chain), the A* prior, recipes, registry."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 from chain_mdp import GOAL, OBS, ChainEnv, chain_observation, q_star  # the shared test MDP
+from scripts import load_recipe  # tests/scripts.py
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Categorical
@@ -20,7 +18,7 @@ from guidedog.envs.transforms import GridDiscretisation
 from guidedog.modules import BoundedResidual, HybridQ, QTable, SelectFeatures, distance_prior, make_residual
 from guidedog.objectives import HybridQLoss, TabularQLoss
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
 def batch(states, actions, rewards, next_states, terminated, obs_size=OBS, seed=0):
     g = torch.Generator().manual_seed(seed)
     n = len(states)
@@ -280,12 +278,6 @@ def test_astar_prior_orders_states_by_distance():
     with pytest.raises(ValueError, match="split evenly"):
         distance_prior(layout, GridDiscretisation(shape=(7, 7), heading_bins=4))
 
-
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.mark.parametrize("overrides", [[], ["layout=simple"]])

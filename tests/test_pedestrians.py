@@ -2,11 +2,9 @@
 to the free side, slows, waits when it cannot pass, returns to its loop, never walks into a wall or an agent;
 the option's path through load / make_env; small versions of benchmarks/pedestrians.py."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
+from scripts import ROOT, load_benchmark  # tests/scripts.py
 
 import guidedog.envs as ge
 from guidedog.envs import Layout, ResetDistribution
@@ -19,18 +17,11 @@ from guidedog.envs.pedestrians import (
 )
 from guidedog.envs.simulator import BatchedSimulator
 
-ROOT = Path(__file__).resolve().parents[1]
 # Recorded from the code before pedestrian_avoidance existed (commit 7c2e816's controller) by the procedures
 # below: the controller on seeded inputs, load("dynamic") and the batched simulator driven by the route follower.
 REFERENCE = ROOT / "tests" / "data" / "pedestrians_stop_reference.npz"
 SIDESTEP = CrowdConfig(pedestrian_avoidance="sidestep")
 
-
-def load_benchmark(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 bench = load_benchmark("pedestrians")

@@ -1,25 +1,14 @@
 """Runs that survive: SIGKILL at random moments then resume, and faults inside a run."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from scripts import load_benchmark  # tests/scripts.py
 
 from guidedog.algorithms import get_algorithm
 from guidedog.logging import read_records
 from guidedog.training import Hook, train, train_from_cli
 from guidedog.training.checkpoint import load_checkpoint
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_benchmark(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_two_kills_and_resumes_end_as_the_unbroken_run(tmp_path):

@@ -1,7 +1,6 @@
 """The comparison study: statistics on synthetic data, figures and report from a fake study folder, the runner end
 to end on a tiny budget (resume, restart, failure isolation, fail-fast errors)."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -9,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import stats
+from scripts import load_recipe  # tests/scripts.py
 
 from guidedog.algorithms import get_algorithm
 from guidedog.analysis import statistics as st
@@ -17,8 +17,6 @@ from guidedog.analysis.report import markdown_to_html, write_report
 from guidedog.analysis.study import StudyConfig, StudyError, execute, plan, run_study
 from guidedog.config import parse_cli
 from guidedog.logging import EpisodeRecorder, to_jsonable
-
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
 # ---------------------------------------------------------------------------------------------------- statistics
@@ -367,9 +365,7 @@ def test_scoped_overrides_and_list_values():
 
 
 def test_recipe_imports_without_side_effects_and_parses_keys(capsys):
-    spec = importlib.util.spec_from_file_location("compare", RECIPES / "compare.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_recipe("compare")
     assert isinstance(module.defaults, StudyConfig) and capsys.readouterr().out == ""
     cfg = parse_cli(module.defaults, ["algorithms=[q,dqn,ppo]", "layouts=[simple]", "seeds=3", "total_frames=50000",
                                       "workers=2", "out=runs/x", "overrides=[num_envs=16,ppo.epochs=4]"])

@@ -1,12 +1,11 @@
 """Recipes end to end on tiny budgets, resume, config errors, the registry and checkpoints."""
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
+from scripts import load_recipe  # tests/scripts.py
 
 from guidedog.algorithms import Algorithm, available, get_algorithm, register
 from guidedog.algorithms.registry import _REGISTRY
@@ -15,18 +14,11 @@ from guidedog.training import Hook, train, train_from_cli
 from guidedog.training.checkpoint import CheckpointError, load_checkpoint
 from guidedog.training.run_folder import RunFolder, RunFolderError
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 TINY = ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "media=false"]
 PER_ALGO = {"q": ["total_frames=200"], "dqn": ["total_frames=256", "frames_per_batch=32", "learning_starts=64",
                                                "batch_size=32", "replay_size=1000"],
             "ppo": ["total_frames=256", "frames_per_batch=128", "minibatch_size=64", "epochs=1"]}
 
-
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def rows(path):
