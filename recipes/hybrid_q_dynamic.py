@@ -15,8 +15,9 @@ from torchrl.objectives import SoftUpdate
 from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.hybrid_q import LOCAL_OBSERVATION, HybridQConfig, grid_of, local_keys
 from guidedog.algorithms.parts import OffPolicyParts
+from guidedog.algorithms.q import grid_state
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation, GridDiscretisation
+from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
 from guidedog.modules import HybridQ, distance_prior
 from guidedog.objectives import HybridQLoss
@@ -28,7 +29,7 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
     """Named keys; as transforms: the flat observation, the residual's local one (no position), the grid state."""
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     local = [FlatObservation(local_keys(cfg), out_key=LOCAL_OBSERVATION)] if cfg.residual_inputs == "local" else []
-    grid = GridDiscretisation.from_layout(layout, heading_bins=cfg.heading_bins, subdivisions=cfg.grid_subdivisions)
+    grid = grid_state(cfg, layout)  # cell, heading bin (and the obstacle-ahead bit with obstacle_range > 0)
     return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), *local, grid,
                                        reward_transform(cfg, layout), EpisodeStatistics()))
 

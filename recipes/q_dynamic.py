@@ -14,9 +14,9 @@ from torchrl.modules import EGreedyModule, QValueModule
 
 from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.parts import OffPolicyParts
-from guidedog.algorithms.q import QConfig
+from guidedog.algorithms.q import QConfig, grid_state
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation, GridDiscretisation
+from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
 from guidedog.modules import QTable
 from guidedog.objectives import TabularQLoss
@@ -28,7 +28,7 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
     """Named keys from the world; as transforms: the grid state the table is indexed by ("state", from gps and
     heading), the reward and per-episode totals (and the flat observation, unused by the table)."""
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
-    grid = GridDiscretisation.from_layout(layout, heading_bins=cfg.heading_bins, subdivisions=cfg.grid_subdivisions)
+    grid = grid_state(cfg, layout)  # cell, heading bin (and the obstacle-ahead bit with obstacle_range > 0)
     reward = reward_transform(cfg, layout)  # progress shaping (default) or the thesis's scheme
     return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), grid, reward, EpisodeStatistics()))
 

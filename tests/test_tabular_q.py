@@ -145,3 +145,24 @@ def test_with_visit_steps_it_still_converges_to_q_star():
         transitions, td = env.step_and_maybe_reset(td)
         loss(transitions)
     assert torch.allclose(q.table, q_star(gamma), atol=5e-2), q.table
+
+
+def test_obstacle_range_puts_the_lidar_bit_in_the_state_and_doubles_the_table():
+    from guidedog.algorithms import get_algorithm
+    from guidedog.config import ConfigError, apply_overrides
+    from guidedog.envs import resolve_layout
+    from guidedog.training.run import build_env
+
+    algo = get_algorithm("q")
+    layout = resolve_layout("simple")
+    sizes = {}
+    for value in ("0", "0.5"):
+        cfg = apply_overrides(algo.config_cls(layout="simple", body="fast"), [f"obstacle_range={value}"])
+        env = build_env(cfg, algo, layout, 2, 0, curriculum=False)
+        td = env.rollout(5, break_when_any_done=False)
+        sizes[value] = algo.build(cfg, env).modules["qtable"].num_states
+        assert (("next", "obstacle_ahead") in td.keys(True)) == (value != "0")
+        env.close()
+    assert sizes["0.5"] == 2 * sizes["0"]
+    with pytest.raises(ConfigError, match="obstacle_range"):
+        apply_overrides(algo.config_cls(), ["obstacle_range=-1"])

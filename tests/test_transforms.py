@@ -17,6 +17,7 @@ from guidedog.envs.events import EVENT_KEYS, ThesisReward
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, observation_scales, pack_observation
 from guidedog.envs.layout import Layout
 from guidedog.envs.transforms import (
+    ClearanceReward,
     EpisodeStatistics,
     FlatObservation,
     GridDiscretisation,
@@ -94,6 +95,34 @@ def test_grid_unbatched_nan_and_decode():
     states = torch.arange(grid.num_states)
     cell, heading_bin = grid.decode(states)
     assert torch.equal(grid.encode(cell, heading_bin), states)
+
+
+def test_grid_obstacle_bit_reads_the_front_arc_of_the_lidar():
+    grid = GridDiscretisation(shape=(4, 6), cell_size=1.0, heading_bins=4, obstacle_range=0.5,
+                              obstacle_arc=math.radians(30))
+    plain = GridDiscretisation(shape=(4, 6), cell_size=1.0, heading_bins=4)
+    assert grid.num_states == 2 * plain.num_states and grid.in_keys[-1] == "lidar"
+    lidar = torch.full((5, 36), 4.0)  # beam 0 straight ahead, 10 degrees apart, counter-clockwise
+    lidar[1, 3] = 0.3  # 30 degrees left: inside the arc
+    lidar[2, 33] = 0.3  # 30 degrees right: inside
+    lidar[3, 4] = 0.1  # 40 degrees left: outside
+    lidar[4, 0] = 0.6  # ahead but beyond obstacle_range
+    td = TensorDict(gps=torch.tensor([[-2.5, 1.5]]).expand(5, 2), heading=torch.tensor([[1.0, 0.0]]).expand(5, 2),
+                    lidar=lidar, batch_size=[5])
+    grid._call(td)
+    assert td["obstacle_ahead"][:, 0].tolist() == [False, True, True, False, False]
+    base = plain._call(td.clone())["state"]
+    assert torch.equal(td["state"], base * 2 + td["obstacle_ahead"][:, 0].long())
+    states = torch.arange(grid.num_states)
+    cell, heading_bin = grid.decode(states)
+    assert torch.equal(grid.encode(cell, heading_bin, (states % 2).bool()[:, None]), states)
+    spec = grid.transform_observation_spec(Composite(gps=Unbounded(shape=(5, 2)), heading=Unbounded(shape=(5, 2)),
+                                                     lidar=Unbounded(shape=(5, 36)), shape=(5,)))
+    assert spec["state"].space.n == grid.num_states and spec["obstacle_ahead"].dtype == torch.bool
+    with pytest.raises(KeyError, match="lidar"):
+        grid._call(TensorDict(gps=torch.zeros(1, 2), heading=torch.ones(1, 2), batch_size=[1]))
+    with pytest.raises(ValueError, match="obstacle_range"):
+        GridDiscretisation(obstacle_range=-1.0)
 
 
 def test_grid_missing_key_and_bad_arguments():
@@ -291,6 +320,34 @@ def test_reward_forward_relabels_stored_transitions():
         batch_size=[2],
     )
     assert reward(td)["next", "reward"][:, 0].tolist() == pytest.approx([1.0, -0.5])
+
+
+def test_clearance_reward_prices_the_lidar_minimum_short_of_the_margin():
+    term = ClearanceReward(weight=-4.0, margin=0.25)
+    lidar = torch.tensor([[0.10, 3.0, 2.0], [0.30, 0.5, 4.0], [0.25, 1.0, 1.0]], dtype=torch.float64)
+    after = TensorDict(lidar=lidar, reward=torch.full((3, 1), 0.5), batch_size=[3])
+    out = term._step(TensorDict(batch_size=[3]), after)["reward"]
+    assert out.dtype == torch.float32 and out[:, 0].tolist() == pytest.approx([0.5 - 4 * 0.15, 0.5, 0.5])
+    with pytest.raises(KeyError, match="post-step scan"):
+        term._step(TensorDict(batch_size=[3]), TensorDict(reward=torch.zeros(3, 1), batch_size=[3]))
+    with pytest.raises(ValueError, match="margin must be >= 0"):
+        ClearanceReward(-1.0, margin=-0.1)
+
+
+def test_clearance_reward_config_keys_compose_after_the_scheme(layout):
+    from guidedog.algorithms.common import reward_transform
+    from guidedog.algorithms.ppo import PPOConfig
+    from guidedog.config import apply_overrides
+
+    assert isinstance(reward_transform(PPOConfig(), layout), ProgressReward)  # off: today's transform, alone
+    cfg = apply_overrides(PPOConfig(), ["clearance_reward=-2", "clearance_margin=0.3"])
+    composed = reward_transform(cfg, layout)
+    assert isinstance(composed, Compose) and isinstance(composed[0], ProgressReward)
+    assert (composed[1].weight, composed[1].margin) == (-2.0, 0.3)
+    before = TensorDict(geodesic_distance=torch.tensor([[2.0]]), batch_size=[1])
+    after = TensorDict(geodesic_distance=torch.tensor([[2.0]]), lidar=torch.tensor([[0.1, 1.0]]), **_events([1]),
+                       batch_size=[1])
+    assert composed._step(before, after)["reward"].item() == pytest.approx(-0.01 - 2 * 0.2)
 
 
 # ---------------------------------------------------------------------------------------------------- statistics

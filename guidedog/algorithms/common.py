@@ -5,12 +5,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from torchrl.envs import Compose
+
 from guidedog.config import ConfigError, RunConfig, option
 from guidedog.envs.bodies import BODIES
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, HANDLER_OBSERVATION_KEYS, OBSERVATION_MODES, resolve_scales
 from guidedog.envs.handler import HANDLER_SIDES, HandlerConfig
 from guidedog.envs.pedestrians import AVOIDANCE_MODES
 from guidedog.envs.transforms import (
+    ClearanceReward,
     EpisodeStatistics,
     FlatObservation,
     GridDiscretisation,
@@ -38,6 +41,10 @@ class NavigationConfig(RunConfig):
     step_cost: float = option(0.01, "progress scheme: cost per macro-step")
     collision_reward: float = option(-1.0, "progress scheme: reward on a collision")
     fall_reward: float = option(-5.0, "progress scheme: reward on a fall")
+    clearance_reward: float = option(0.0, "reward per metre the dog's post-step LiDAR minimum falls short of "
+                                          "clearance_margin, added to either scheme (negative: a penalty for "
+                                          "squeezing past pedestrians and walls before contact; 0: off)")
+    clearance_margin: float = option(0.25, "the LiDAR minimum (m) below which clearance_reward applies", minimum=0)
     goal_reward: float = option(10.0, "progress scheme: reward on reaching the goal")
     curriculum_start: float = option(0.0, "probability of starting on a random route cell at frame 0")
     curriculum_end: float = option(0.0, "... at frame curriculum_frames (linear in between, then constant)")
@@ -126,15 +133,13 @@ class NavigationConfig(RunConfig):
         return dataclasses.replace(self, handler=True, handler_observation=False)
 
 
-def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, heading_bins: int = 8,
-                   grid_subdivisions: int = 1) -> list:
-    """[FlatObservation, GridDiscretisation?, reward transform, HandlerReward?, EpisodeStatistics] for ``cfg``:
-    every algorithm's env has "observation" (the flat vector of ``cfg.observation_keys``); the handler's reward
-    terms only when the handler is on and one of their weights is not 0."""
+def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | None = None) -> list:
+    """[FlatObservation, grid?, reward transform, HandlerReward?, EpisodeStatistics] for ``cfg``: every
+    algorithm's env has "observation" (the flat vector of ``cfg.observation_keys``); the tabular ones give their
+    ``grid`` state; the handler's reward terms only when the handler is on and one of their weights is not 0."""
     transforms = [FlatObservation(cfg.observation_keys)]
-    if grid_state:
-        transforms.append(GridDiscretisation.from_layout(layout, heading_bins=heading_bins,
-                                                         subdivisions=grid_subdivisions))
+    if grid is not None:
+        transforms.append(grid)
     transforms.append(reward_transform(cfg, layout))
     if cfg.handler and (cfg.handler_collision_reward or cfg.handler_clearance_reward or cfg.handler_tension_reward):
         transforms.append(HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward,
@@ -145,13 +150,17 @@ def env_transforms(cfg: NavigationConfig, layout, grid_state: bool = False, head
 
 def reward_transform(cfg: NavigationConfig, layout):
     """The reward scheme ``cfg.reward`` names, as a transform: the progress shaping with its weights, or the
-    thesis's scheme scaled to ``layout``."""
+    thesis's scheme scaled to ``layout``; followed by the clearance term when ``cfg.clearance_reward`` is not 0."""
     if cfg.reward == "progress":
-        return ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost, collision=cfg.collision_reward,
-                              fall=cfg.fall_reward, goal=cfg.goal_reward)
-    if cfg.reward == "thesis":
-        return GuideDogReward.from_layout(layout)
-    raise ValueError(f"reward must be 'progress' or 'thesis', got {cfg.reward!r}")
+        scheme = ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost, collision=cfg.collision_reward,
+                                fall=cfg.fall_reward, goal=cfg.goal_reward)
+    elif cfg.reward == "thesis":
+        scheme = GuideDogReward.from_layout(layout)
+    else:
+        raise ValueError(f"reward must be 'progress' or 'thesis', got {cfg.reward!r}")
+    if not cfg.clearance_reward:
+        return scheme  # the world of every run before the term existed, transform for transform
+    return Compose(scheme, ClearanceReward(cfg.clearance_reward, cfg.clearance_margin))
 
 
 def curriculum_probability(cfg: NavigationConfig, frames: int) -> float:

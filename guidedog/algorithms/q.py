@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from tensordict.nn import TensorDictSequential
@@ -11,6 +12,7 @@ from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_tran
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
+from guidedog.envs.transforms import GridDiscretisation
 from guidedog.modules import QTable
 from guidedog.objectives import TabularQLoss
 
@@ -43,6 +45,10 @@ class QConfig(NavigationConfig):
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
     heading_bins: int = option(16, "heading bins of the grid state (16: every turn macro, 27 deg, changes bin)")
     grid_subdivisions: int = option(1, "grid-state cells per maze cell, per side (2: 0.25 m cells)")
+    obstacle_range: float = option(0.0, "a bit in the grid state: a LiDAR return within this many metres in the "
+                                        "front arc (doubles the table; 0: off)", minimum=0)
+    obstacle_arc: float = option(30.0, "obstacle_range: half-width of the front arc (degrees)", minimum=0,
+                                 maximum=180)
     init: float = option(0.0, "initial Q value")
     replay_size: int = option(100_000, "0: learn from each collected batch online only (eq. 1 as in the thesis); "
                                        "else replay capacity: the same update also on replayed transitions")
@@ -54,9 +60,16 @@ class QConfig(NavigationConfig):
         check_epsilon(self)
 
 
+def grid_state(cfg: QConfig, layout) -> GridDiscretisation:
+    """The grid state the table is indexed by: ``layout``'s cells (split ``grid_subdivisions`` times), heading
+    bins, and the obstacle-ahead bit when ``obstacle_range`` > 0."""
+    return GridDiscretisation.from_layout(layout, heading_bins=cfg.heading_bins, subdivisions=cfg.grid_subdivisions,
+                                          obstacle_range=cfg.obstacle_range,
+                                          obstacle_arc=math.radians(cfg.obstacle_arc))
+
+
 def transforms(cfg: QConfig, layout) -> list:
-    return env_transforms(cfg, layout, grid_state=True, heading_bins=cfg.heading_bins,
-                          grid_subdivisions=cfg.grid_subdivisions)
+    return env_transforms(cfg, layout, grid_state(cfg, layout))
 
 
 def build(cfg: QConfig, env) -> OffPolicyParts:

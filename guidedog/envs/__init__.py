@@ -27,7 +27,7 @@ _LAZY = {  # torch-dependent pieces load on first use, so the dm_env world impor
     "RESET_PROBABILITY": "guidedog.envs.batched",
     "FlatObservation": "guidedog.envs.transforms", "GridDiscretisation": "guidedog.envs.transforms",
     "GuideDogReward": "guidedog.envs.transforms", "ProgressReward": "guidedog.envs.transforms",
-    "HandlerReward": "guidedog.envs.transforms",
+    "HandlerReward": "guidedog.envs.transforms", "ClearanceReward": "guidedog.envs.transforms",
     "EpisodeStatistics": "guidedog.envs.transforms",
 }
 

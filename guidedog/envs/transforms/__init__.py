@@ -18,8 +18,8 @@ Reward transforms overwrite "reward" by default, so put :class:`EpisodeStatistic
 
 from guidedog.envs.transforms.grid import GridDiscretisation
 from guidedog.envs.transforms.observation import FlatObservation
-from guidedog.envs.transforms.rewards import GuideDogReward, HandlerReward, ProgressReward
+from guidedog.envs.transforms.rewards import ClearanceReward, GuideDogReward, HandlerReward, ProgressReward
 from guidedog.envs.transforms.statistics import EpisodeStatistics
 
-__all__ = ["EpisodeStatistics", "FlatObservation", "GridDiscretisation", "GuideDogReward", "HandlerReward",
-           "ProgressReward"]
+__all__ = ["ClearanceReward", "EpisodeStatistics", "FlatObservation", "GridDiscretisation", "GuideDogReward",
+           "HandlerReward", "ProgressReward"]

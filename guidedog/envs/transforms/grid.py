@@ -25,6 +25,13 @@ class GridDiscretisation(DerivedObservation):
     ``(row * cols + col) * heading_bins + heading_bin``, so a Q-table ``(num_states, num_actions)`` indexed by
     "state" gives ``(*B, num_actions)`` action values directly.
 
+    With ``obstacle_range > 0`` the state also says whether anything is ahead: the LiDAR ("lidar", beam 0
+    straight ahead, counter-clockwise) has a return within ``obstacle_range`` metres inside ``obstacle_arc`` radians
+    either side of the heading. That bit is "obstacle_ahead" ``(*B, 1)`` bool and the state's lowest digit,
+    ``grid state * 2 + bit``, so the table doubles. Why: the cell and heading cannot see a pedestrian standing in
+    the way, so one table entry must serve both "clear" and "blocked" and its argmax stalls or walks into it; the
+    thesis's own state had each cell's occupancy from sensing.
+
     "heading" is ``(cos yaw, sin yaw)``; a last dimension of 1 is read as the yaw angle in radians. A NaN
     position (a broken simulation, whose episode is ending anyway) maps to the arena centre rather than
     to an invalid index. Positions and headings are read at float32 precision (``as_float32``).
@@ -37,6 +44,10 @@ class GridDiscretisation(DerivedObservation):
         heading_bins: int = 8,
         in_keys: Sequence[NestedKey] = ("gps", "heading"),
         out_keys: Sequence[NestedKey] = ("cell", "heading_bin", "state"),
+        obstacle_range: float = 0.0,
+        obstacle_arc: float = math.radians(30.0),
+        lidar_key: NestedKey = "lidar",
+        obstacle_key: NestedKey = "obstacle_ahead",
     ):
         rows, cols = (int(v) for v in shape)
         if rows < 1 or cols < 1:
@@ -53,6 +64,14 @@ class GridDiscretisation(DerivedObservation):
                 f"GridDiscretisation takes in_keys (position, heading) and out_keys (cell, heading_bin, state); "
                 f"got {in_keys} and {out_keys}"
             )
+        if not (math.isfinite(obstacle_range) and obstacle_range >= 0):
+            raise ValueError(f"obstacle_range must be >= 0 metres (0: off), got {obstacle_range}")
+        if not 0 <= obstacle_arc <= math.pi:
+            raise ValueError(f"obstacle_arc must be in [0, pi] radians, got {obstacle_arc}")
+        self.obstacle_range = float(obstacle_range)
+        self.obstacle_arc = float(obstacle_arc)
+        if self.obstacle_range:
+            in_keys, out_keys = [*in_keys, lidar_key], [*out_keys, obstacle_key]
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.shape = (rows, cols)
         self.cell_size = float(cell_size)
@@ -70,8 +89,9 @@ class GridDiscretisation(DerivedObservation):
 
     @property
     def num_states(self) -> int:
-        """Number of discrete states: rows * cols * heading_bins (the Q-table's first dimension)."""
-        return self.shape[0] * self.shape[1] * self.heading_bins
+        """Number of discrete states: rows * cols * heading_bins, twice that with the obstacle bit (the Q-table's
+        first dimension)."""
+        return self.shape[0] * self.shape[1] * self.heading_bins * (2 if self.obstacle_range else 1)
 
     # ------------------------------------------------------------------ maths
     def cell(self, xy: torch.Tensor) -> torch.Tensor:
@@ -95,13 +115,31 @@ class GridDiscretisation(DerivedObservation):
         bins = torch.floor(torch.nan_to_num(yaw, nan=0.0) / width + 0.5)
         return torch.remainder(bins, self.heading_bins).to(torch.int64)
 
-    def encode(self, cell: torch.Tensor, heading_bin: torch.Tensor) -> torch.Tensor:
-        """(row, col) ``(..., 2)`` and bin ``(..., 1)`` -> flat state ``(...,)``."""
-        return (cell[..., 0] * self.shape[1] + cell[..., 1]) * self.heading_bins + heading_bin[..., 0]
+    def obstacle_ahead(self, lidar: torch.Tensor) -> torch.Tensor:
+        """``(..., num_beams)`` ranges -> ``(..., 1)`` bool: a return within obstacle_range inside the front arc."""
+        n = lidar.shape[-1]
+        bearing = torch.remainder(torch.arange(n, dtype=torch.float64) * (2 * math.pi / n) + math.pi, 2 * math.pi)
+        front = (bearing - math.pi).abs() <= self.obstacle_arc + 1e-9
+        ranges = torch.nan_to_num(lidar.to(torch.float64), nan=math.inf)[..., front.to(lidar.device)]
+        return (ranges < self.obstacle_range).any(dim=-1, keepdim=True)
+
+    def encode(self, cell: torch.Tensor, heading_bin: torch.Tensor, blocked: torch.Tensor | None = None
+               ) -> torch.Tensor:
+        """(row, col) ``(..., 2)``, bin ``(..., 1)`` and, with the obstacle bit, ``(..., 1)`` bool -> flat state
+        ``(...,)``."""
+        state = (cell[..., 0] * self.shape[1] + cell[..., 1]) * self.heading_bins + heading_bin[..., 0]
+        if self.obstacle_range:
+            if blocked is None:
+                raise ValueError("this grid state has the obstacle bit (obstacle_range > 0): encode needs blocked")
+            state = state * 2 + blocked[..., 0].to(torch.int64)
+        return state
 
     def decode(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Flat state ``(...,)`` -> ((row, col) ``(..., 2)``, bin ``(..., 1)``), e.g. to draw a Q-table."""
+        """Flat state ``(...,)`` -> ((row, col) ``(..., 2)``, bin ``(..., 1)``), e.g. to draw a Q-table (the obstacle
+        bit, if any, is ``state % 2``)."""
         state = torch.as_tensor(state)
+        if self.obstacle_range:
+            state = torch.div(state, 2, rounding_mode="floor")
         heading_bin = torch.remainder(state, self.heading_bins)
         flat_cell = torch.div(state, self.heading_bins, rounding_mode="floor")
         cols = self.shape[1]
@@ -110,15 +148,19 @@ class GridDiscretisation(DerivedObservation):
 
     # ------------------------------------------------------------------ TorchRL hooks
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        pos_key, heading_key = self.in_keys
-        cell_key, bin_key, state_key = self.out_keys
+        pos_key, heading_key = self.in_keys[:2]
+        cell_key, bin_key, state_key = self.out_keys[:3]
         xy = require(next_tensordict, pos_key, self, "tensordict")
         heading = require(next_tensordict, heading_key, self, "tensordict")
         cell = self.cell(xy)
         heading_bin = self.heading_bin(heading)
+        blocked = None
+        if self.obstacle_range:
+            blocked = self.obstacle_ahead(require(next_tensordict, self.in_keys[2], self, "tensordict"))
+            next_tensordict.set(self.out_keys[3], blocked)
         next_tensordict.set(cell_key, cell)
         next_tensordict.set(bin_key, heading_bin)
-        next_tensordict.set(state_key, self.encode(cell, heading_bin))
+        next_tensordict.set(state_key, self.encode(cell, heading_bin, blocked))
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -130,7 +172,9 @@ class GridDiscretisation(DerivedObservation):
                 )
         batch, device = observation_spec.shape, observation_spec.device
         rows, cols = self.shape
-        cell_key, bin_key, state_key = self.out_keys
+        cell_key, bin_key, state_key = self.out_keys[:3]
+        if self.obstacle_range:
+            observation_spec[self.out_keys[3]] = Categorical(2, shape=(*batch, 1), dtype=torch.bool, device=device)
         observation_spec[cell_key] = Bounded(
             low=torch.zeros((*batch, 2), dtype=torch.int64),
             high=torch.tensor([rows - 1, cols - 1], dtype=torch.int64).expand(*batch, 2).clone(),
@@ -145,5 +189,5 @@ class GridDiscretisation(DerivedObservation):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(shape={self.shape}, cell_size={self.cell_size}, heading_bins={self.heading_bins}, "
-            f"num_states={self.num_states})"
+            f"obstacle_range={self.obstacle_range}, num_states={self.num_states})"
         )

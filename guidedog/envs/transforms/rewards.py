@@ -17,7 +17,7 @@ from guidedog.envs.events import ThesisReward
 from guidedog.envs.layout import Layout
 from guidedog.envs.transforms._common import as_float32, as_keys, check_finite, require
 
-__all__ = ["GuideDogReward", "HandlerReward", "ProgressReward"]
+__all__ = ["ClearanceReward", "GuideDogReward", "HandlerReward", "ProgressReward"]
 
 
 class _EventReward(Transform):
@@ -200,7 +200,21 @@ class ProgressReward(_EventReward):
         )
 
 
-class HandlerReward(Transform):
+class _AddedReward(Transform):
+    """Shared plumbing of the terms added to a reward already there: the float64 sum and the offline ``forward``."""
+
+    def _add(self, next_tensordict: TensorDictBase, extra: torch.Tensor) -> TensorDictBase:
+        reward = require(next_tensordict, self.out_keys[0], self, "next tensordict")
+        next_tensordict.set(self.out_keys[0], (reward.to(torch.float64) + extra.reshape(reward.shape)).to(reward.dtype))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline use: add the terms to stored transitions' rewards (``tensordict`` with a "next" entry)."""
+        tensordict.set("next", self._step(tensordict, require(tensordict, "next", self, "transition tensordict")))
+        return tensordict
+
+
+class HandlerReward(_AddedReward):
     """Handler-aware terms added to the reward already in ``out_key`` (put it after the dog's reward
     transform): ``collision * [handler_collision] + clearance * max(0, margin - handler_clearance)
     + tension * harness_tension`` (issue 16). Off unless given weights: every default is 0.
@@ -226,17 +240,38 @@ class HandlerReward(Transform):
         where = "next tensordict (the step's handler keys: is the handler on?)"
         collision, clearance, tension = (require(next_tensordict, key, self, where).to(torch.float64)
                                          for key in self.in_keys)
-        reward = require(next_tensordict, self.out_keys[0], self, "next tensordict")
         extra = (self.collision * collision + self.clearance * torch.clamp(self.margin - clearance, min=0.0)
                  + self.tension * tension)
-        next_tensordict.set(self.out_keys[0], (reward.to(torch.float64) + extra.reshape(reward.shape)).to(reward.dtype))
-        return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Offline use: add the terms to stored transitions' rewards (``tensordict`` with a "next" entry)."""
-        tensordict.set("next", self._step(tensordict, require(tensordict, "next", self, "transition tensordict")))
-        return tensordict
+        return self._add(next_tensordict, extra)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(collision={self.collision}, clearance={self.clearance}, "
                 f"margin={self.margin}, tension={self.tension})")
+
+
+class ClearanceReward(_AddedReward):
+    """``weight * max(0, margin - min(lidar))`` added to the reward already in ``out_key`` (put it after the
+    dog's reward transform): a price on passing close to anything, paid per metre the post-step LiDAR minimum falls
+    short of ``margin``, before a contact happens. Off unless given a weight (issue 19).
+
+    Why: on ``dynamic`` most collisions are the dog brushing past a pedestrian that stopped for it; the collision
+    penalty arrives only at contact, while the LiDAR minimum falls below ~0.25 m at every colliding macro and on
+    few others, so a margin there prices the squeeze without pricing every wall. Float64 maths, cast to the
+    reward's dtype.
+    """
+
+    def __init__(self, weight: float = 0.0, margin: float = 0.25, *, lidar_key: NestedKey = "lidar",
+                 out_key: NestedKey = "reward"):
+        super().__init__(in_keys=[lidar_key], out_keys=[out_key])
+        self.weight = check_finite("weight", weight)
+        self.margin = check_finite("margin", margin)
+        if self.margin < 0:
+            raise ValueError(f"margin must be >= 0 metres, got {margin}")
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        lidar = require(next_tensordict, self.in_keys[0], self, "next tensordict (the post-step scan)")
+        nearest = lidar.to(torch.float64).min(dim=-1).values
+        return self._add(next_tensordict, self.weight * torch.clamp(self.margin - nearest, min=0.0))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(weight={self.weight}, margin={self.margin})"
