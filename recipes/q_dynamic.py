@@ -14,11 +14,11 @@ from torchrl.modules import EGreedyModule, QValueModule
 
 from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.parts import OffPolicyParts
-from guidedog.algorithms.q import QConfig, grid_state
+from guidedog.algorithms.q import QConfig, average_rate, grid_state
 from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
-from guidedog.modules import QTable
+from guidedog.modules import QTable, QTableAverage
 from guidedog.objectives import TabularQLoss
 from guidedog.training import assemble, config_from_cli, open_folder
 from guidedog.training.envs import uses_curriculum, world_options
@@ -42,15 +42,20 @@ def main(argv):
         env = world(cfg, layout, cfg.num_envs, cfg.seed, uses_curriculum(cfg), training=True)
 
         # the table (states from the grid transform's spec x macros), greedy argmax and epsilon-greedy
+        # (visits: the update count of each entry, for visit_steps; average: the table's running average)
         table = QTable(int(env.observation_spec["state"].space.n), int(env.action_spec.n), init=cfg.init,
-                       visits=cfg.visit_steps)  # visits: the update count of each entry, for visit_steps
-        greedy = TensorDictSequential(table, QValueModule(spec=env.action_spec_unbatched))
+                       visits=cfg.visit_steps, average=cfg.average_frames > 0)
+        argmax = QValueModule(spec=env.action_spec_unbatched)
+        acting = TensorDictSequential(table, argmax)  # exploration acts on the live table
+        # the greedy policy (evaluations, last.pt): the table, or with average_frames its running average
+        greedy = TensorDictSequential(QTableAverage(table), argmax) if cfg.average_frames else acting
         explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                                 annealing_num_steps=max(cfg.eps_frames, 1))
 
         # the TD update Q += alpha (r + gamma max Q' - Q), with the step size annealed over alpha_frames
         # (visit_steps: and at least 1 / (n + 1) for an entry's (n + 1)-th update)
-        loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps)
+        loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps,
+                            average_rate=average_rate(cfg))
 
         def schedules(frames):
             loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)
@@ -58,7 +63,7 @@ def main(argv):
 
         # one batch per macro-step of all robots: updated online, then on replay_size-buffer minibatches
         parts = OffPolicyParts(
-            policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
+            policy=TensorDictSequential(acting, explore), greedy=greedy, loss=loss,
             modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
             replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
             online_update=True, replay_keys=list(loss.in_keys), schedules=schedules)

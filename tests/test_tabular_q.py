@@ -1,5 +1,7 @@
 """TabularQLoss: eq. (1) of the thesis, checked against the analytic Q* of a tiny chain and by hand."""
 
+import math
+
 import pytest
 import torch
 from chain_mdp import GOAL, ChainEnv, q_star  # the shared test MDP (tests/chain_mdp.py)
@@ -166,3 +168,68 @@ def test_obstacle_range_puts_the_lidar_bit_in_the_state_and_doubles_the_table():
     assert sizes["0.5"] == 2 * sizes["0"]
     with pytest.raises(ConfigError, match="obstacle_range"):
         apply_overrides(algo.config_cls(), ["obstacle_range=-1"])
+
+
+def test_average_rate_keeps_an_exponential_average_that_the_greedy_reader_reads():
+    from guidedog.modules import QTableAverage
+
+    table = QTable(3, 2, average=True)
+    loss = TabularQLoss(table, gamma=0.0, alpha=0.5, average_rate=0.25)
+    expected = torch.zeros(3, 2)
+    for reward in (4.0, 4.0, -8.0):
+        loss(transition(0, 1, reward, 2))
+        expected += 0.25 * (table.table - expected)  # after each update, towards the updated table
+    assert table.table[0, 1].item() == pytest.approx(-2.5)  # 2, 3, then 3 + 0.5 (-8 - 3)
+    assert torch.allclose(table.average, expected)
+    td = TensorDict(state=torch.tensor([0, 1]), batch_size=[2])
+    assert torch.allclose(QTableAverage(table)(td)["action_value"], expected[[0, 1]])
+    assert torch.equal(table(td.clone())["action_value"], table.table[[0, 1]])  # the live table is unchanged
+    with pytest.raises(ValueError, match="average=True"):
+        TabularQLoss(QTable(3, 2), average_rate=0.1)
+    with pytest.raises(ValueError, match="average=True"):
+        QTableAverage(QTable(3, 2))
+
+
+def test_the_average_round_trips_and_old_tables_load_with_it_equal_to_the_table():
+    table = QTable(3, 2, average=True)
+    table.table.fill_(1.0)
+    table.average.fill_(0.5)
+    copy = QTable(3, 2, average=True)
+    copy.load_state_dict(table.state_dict())
+    assert torch.equal(copy.average, table.average)
+    old = QTable(3, 2).init_from(torch.arange(6.0).reshape(3, 2))
+    copy.load_state_dict(old.state_dict())  # saved before averages existed
+    assert torch.equal(copy.average, old.table) and torch.equal(copy.table, old.table)
+
+
+def test_average_frames_makes_the_greedy_policy_read_the_average_and_only_for_q():
+    from guidedog.algorithms import get_algorithm
+    from guidedog.algorithms.q import average_rate
+    from guidedog.config import ConfigError, apply_overrides
+    from guidedog.envs import resolve_layout
+    from guidedog.modules import QTableAverage
+    from guidedog.training.run import build_env
+
+    algo = get_algorithm("q")
+    cfg = apply_overrides(algo.config_cls(layout="simple", body="fast"), ["average_frames=20000"])
+    # 32 frames a batch, 1 online + 4 replayed updates: forgets 1/e over 20k frames = 3125 updates
+    assert average_rate(cfg) == pytest.approx(1 - math.exp(-1 / 3125))
+    assert average_rate(algo.config_cls()) == 0.0
+    env = build_env(cfg, algo, resolve_layout("simple"), 2, 0, curriculum=False)
+    parts = algo.build(cfg, env)
+    assert isinstance(parts.greedy[0], QTableAverage) and parts.loss.average_rate == average_rate(cfg)
+    table = parts.modules["qtable"]
+    table.table[:, 0] = 1.0  # the live table prefers action 0, its average (still zeros + a tie-break) does not
+    table.average[:, 3] = 1.0
+    td = env.reset()
+
+    def actions(policy):
+        action = policy(td.clone())["action"]
+        return action.argmax(-1) if action.ndim == 2 else action
+
+    assert (actions(parts.greedy) == 3).all()
+    parts.modules["explore"].eps.fill_(0.0)
+    assert (actions(parts.policy) == 0).all()
+    env.close()
+    with pytest.raises(ConfigError, match="average_frames"):
+        apply_overrides(get_algorithm("hybrid_q").config_cls(), ["average_frames=1000"])

@@ -19,7 +19,7 @@ from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.q import QConfig
 from guidedog.algorithms.q import transforms as q_transforms
 from guidedog.algorithms.registry import Algorithm, register
-from guidedog.config import option
+from guidedog.config import ConfigError, option
 from guidedog.envs import resolve_layout
 from guidedog.envs.transforms import FlatObservation, GridDiscretisation
 from guidedog.modules.hybrid_q import HybridQ, distance_prior
@@ -55,6 +55,12 @@ class HybridQConfig(QConfig):
                                       "online residual)")
     frames_per_batch: int = option(0, "frames collected between updates (all envs together); 0: num_envs")
     learning_starts: int = option(0, "random-action frames before learning (replay_size > 0)")
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.average_frames:  # the average would have to cover the residual's weights too
+            raise ConfigError("config key 'average_frames': hybrid_q's greedy policy reads the table and the residual; "
+                              "only tabular q averages its table")
 
 
 PLACE_FEATURES = ("gps", "heading", "goal_vector")  # what the grid state already encodes

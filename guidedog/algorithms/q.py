@@ -13,7 +13,7 @@ from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import option
 from guidedog.envs.transforms import GridDiscretisation
-from guidedog.modules import QTable
+from guidedog.modules import QTable, QTableAverage
 from guidedog.objectives import TabularQLoss
 
 
@@ -40,6 +40,9 @@ class QConfig(NavigationConfig):
     visit_steps: bool = option(False, "floor each (state, action)'s step size at 1 / (its updates + 1): a pair "
                                       "first tried late moves to its target at once instead of creeping from init "
                                       "at alpha_end")
+    average_frames: int = option(0, "the greedy policy (evaluations, last.pt, guidedog eval) acts on an exponential "
+                                    "average of the table over about this many frames (Polyak-Ruppert averaging; "
+                                    "exploration acts on the live table); 0: on the table itself", minimum=0)
     eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0", minimum=0, maximum=1)
     eps_end: float = option(0.05, "epsilon after eps_frames", minimum=0, maximum=1)
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
@@ -72,20 +75,34 @@ def transforms(cfg: QConfig, layout) -> list:
     return env_transforms(cfg, layout, grid_state(cfg, layout))
 
 
+def average_rate(cfg: QConfig) -> float:
+    """The table average's step per update for ``cfg.average_frames``: a batch of ``num_envs`` frames makes one
+    online update and ``updates_per_batch`` replayed ones, and the average forgets by ``1/e`` over
+    ``average_frames`` frames (0: no average)."""
+    if not cfg.average_frames:
+        return 0.0
+    updates = 1 + (cfg.updates_per_batch if cfg.replay_size > 0 else 0)
+    return -math.expm1(-cfg.num_envs / (cfg.average_frames * updates))
+
+
 def build(cfg: QConfig, env) -> OffPolicyParts:
     num_states = int(env.observation_spec["state"].space.n)
-    table = QTable(num_states, int(env.action_spec.n), init=cfg.init, visits=cfg.visit_steps)
-    greedy = TensorDictSequential(table, QValueModule(spec=env.action_spec_unbatched))
+    table = QTable(num_states, int(env.action_spec.n), init=cfg.init, visits=cfg.visit_steps,
+                   average=cfg.average_frames > 0)
+    argmax = QValueModule(spec=env.action_spec_unbatched)
+    acting = TensorDictSequential(table, argmax)
+    greedy = TensorDictSequential(QTableAverage(table), argmax) if cfg.average_frames else acting
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
-    loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps)
+    loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps,
+                        average_rate=average_rate(cfg))
 
     def schedules(frames: int) -> dict:
         loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)
         return {"epsilon": float(explore.eps), "lr": loss.alpha}
 
     return OffPolicyParts(
-        policy=TensorDictSequential(greedy, explore), greedy=greedy, loss=loss,
+        policy=TensorDictSequential(acting, explore), greedy=greedy, loss=loss,
         modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
         replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
         online_update=True, replay_keys=list(loss.in_keys), schedules=schedules,

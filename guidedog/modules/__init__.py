@@ -11,7 +11,7 @@ from guidedog.modules.networks import (
     make_actor_critic,
     make_q_network,
 )
-from guidedog.modules.qtable import QTable
+from guidedog.modules.qtable import QTable, QTableAverage
 from guidedog.modules.recurrent import (
     LSTM_HIDDEN,
     RECURRENT_KEYS,
@@ -21,6 +21,6 @@ from guidedog.modules.recurrent import (
 )
 
 __all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "LSTM_HIDDEN", "RECURRENT_KEYS",
-           "BoundedResidual", "HybridQ", "QTable", "SelectFeatures", "count_parameters", "distance_prior", "lstm_of",
-           "make_actor_critic", "make_q_network", "make_recurrent_actor_critic", "make_residual",
-           "recurrent_transforms"]
+           "BoundedResidual", "HybridQ", "QTable", "QTableAverage", "SelectFeatures", "count_parameters",
+           "distance_prior", "lstm_of", "make_actor_critic", "make_q_network", "make_recurrent_actor_critic",
+           "make_residual", "recurrent_transforms"]

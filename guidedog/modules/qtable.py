@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["QTable"]
+__all__ = ["QTable", "QTableAverage"]
 
 
 class QTable(TensorDictModuleBase):
@@ -25,7 +25,9 @@ class QTable(TensorDictModuleBase):
     The table is a *buffer*, not a parameter: it is saved in ``state_dict`` and moved by
     ``.to()``, but no optimizer or target-network updater touches it (:class:`~guidedog.objectives.TabularQLoss`
     writes it in place). ``visits=True`` adds a second buffer, ``visits``: how many updates each entry has had,
-    which the loss's ``visit_steps`` reads (a table saved without it loads with zero counts).
+    which the loss's ``visit_steps`` reads (a table saved without it loads with zero counts). ``average=True`` adds
+    ``average``: an exponential average of the table's iterates, which the loss's ``average_rate`` keeps and
+    :class:`QTableAverage` reads (a table saved without it loads with the average equal to the table).
 
     The state must be an integer tensor with the tensordict's batch shape (``(N,)`` from
     :class:`~guidedog.envs.GridDiscretisation`); a trailing singleton dimension is squeezed. Any batch shape works
@@ -42,6 +44,7 @@ class QTable(TensorDictModuleBase):
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
         visits: bool = False,
+        average: bool = False,
     ):
         if num_states < 1 or num_actions < 1:
             raise ValueError(f"QTable needs num_states >= 1 and num_actions >= 1, got {num_states}, {num_actions}")
@@ -50,10 +53,13 @@ class QTable(TensorDictModuleBase):
         self.out_keys = [out_key]
         self.register_buffer("table", torch.full((num_states, num_actions), float(init), dtype=dtype, device=device))
         self.register_buffer("visits", torch.zeros_like(self.table) if visits else None)
+        self.register_buffer("average", self.table.clone() if average else None)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         if self.visits is not None and prefix + "visits" not in state_dict:  # saved before counts existed
             state_dict = {**state_dict, prefix + "visits": torch.zeros_like(self.visits)}
+        if self.average is not None and prefix + "average" not in state_dict and prefix + "table" in state_dict:
+            state_dict = {**state_dict, prefix + "average": state_dict[prefix + "table"].clone()}  # saved before
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
@@ -95,3 +101,25 @@ class QTable(TensorDictModuleBase):
     def extra_repr(self) -> str:
         return (f"num_states={self.num_states}, num_actions={self.num_actions}, "
                 f"in_keys={self.in_keys}, out_keys={self.out_keys}")
+
+
+class QTableAverage(TensorDictModuleBase):
+    """Reads a :class:`QTable`'s ``average`` buffer the way the table reads its values: ``td[out_key] =
+    average[td[in_key]]`` (same keys as the table).
+
+    Why: a greedy table policy flips between evaluations a few thousand frames apart, each noisy late update able
+    to swap a near-tie argmax (docs/results.md). The average of the late iterates (Polyak-Ruppert averaging)
+    moves slowly, so the policy it gives holds; exploration keeps acting on the live table, which learns.
+    """
+
+    def __init__(self, qtable: QTable):
+        if qtable.average is None:
+            raise ValueError("QTableAverage needs a table that keeps an average: QTable(..., average=True)")
+        super().__init__()
+        self.qtable = qtable
+        self.in_keys = list(qtable.in_keys)
+        self.out_keys = list(qtable.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.qtable.average[self.qtable._index(tensordict)])
+        return tensordict

@@ -74,6 +74,10 @@ class TabularQLoss(LossModule):
     ``visit_steps=True`` (the table made with ``visits=True``) floors each pair's step size at ``1 / (its updates
     + 1)``, a per-pair Robbins-Monro step: a pair first tried late in training, when the schedule's step is small,
     jumps to its target instead of creeping there from ``init`` (see :func:`table_step`).
+
+    ``average_rate > 0`` (the table made with ``average=True``) moves the table's ``average`` buffer that far
+    towards the table after every update: an exponential average of its iterates, for a greedy policy that holds
+    (:class:`~guidedog.modules.QTableAverage`).
     """
 
     @dataclass
@@ -91,13 +95,18 @@ class TabularQLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, qtable: QTable, gamma: float = 0.99, alpha: float = 0.1, duplicates: str = "sequential",
-                 visit_steps: bool = False):
+                 visit_steps: bool = False, average_rate: float = 0.0):
         super().__init__()
         if duplicates not in DUPLICATES:
             raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
         if visit_steps and qtable.visits is None:
             raise ValueError("visit_steps needs a table that counts its updates: QTable(..., visits=True)")
+        if not 0.0 <= average_rate <= 1.0:
+            raise ValueError(f"average_rate must be in [0, 1], got {average_rate}")
+        if average_rate and qtable.average is None:
+            raise ValueError("average_rate needs a table that keeps an average: QTable(..., average=True)")
         self.visit_steps = visit_steps
+        self.average_rate = average_rate
         self.qtable = qtable
         self.gamma = gamma
         self.alpha = alpha
@@ -148,6 +157,8 @@ class TabularQLoss(LossModule):
 
         table_step(table, state, action, delta, self.alpha, self.duplicates,
                    self.qtable.visits if self.visit_steps else None)
+        if self.average_rate:
+            self.qtable.average.lerp_(table, self.average_rate)
 
         return TensorDict(
             {"loss_td": delta.pow(2).mean(), "td_error_abs_mean": delta.abs().mean()},
