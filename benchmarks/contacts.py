@@ -1,13 +1,15 @@
 """Where a policy's collisions happen: next to a pedestrian or away from every pedestrian (at a wall).
 
-    python benchmarks/contacts.py RUN [--episodes 25] [--checkpoint last]
+    python benchmarks/contacts.py RUN [--episodes 25] [--checkpoint last] [--detail]
 
 Plays the run's greedy policy from the fixed start for ``--episodes`` episodes (one per sub-env, the evaluation
 seeds of ``guidedog eval``) and, at every macro with a collision, measures the centre distance from the dog to
 the nearest pedestrian (its body is 0.2 m in radius; the dog's legs reach beyond its centre by a few tenths of a
 metre): a collision with a pedestrian that close is likely a contact with it, one with none within a metre is a
 wall. A proxy: the contact sensors do not say what the dog touched. Prints the collision macros per episode
-and the distances.
+and the distances; ``--detail`` also prints one line per collision macro: the episode, the macro, which
+pedestrian was nearest, its distance, its bearing from the dog's heading (degrees, counter-clockwise), how far
+it moved in that macro (0: it stopped for the dog) and the macro the dog chose.
 """
 
 from __future__ import annotations
@@ -26,23 +28,37 @@ def main(argv=None) -> None:
     parser.add_argument("run")
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--checkpoint", default="last", choices=("last", "best"))
+    parser.add_argument("--detail", action="store_true", help="one line per collision macro")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     n = args.episodes
     run = load_run(args.run, args.checkpoint, num_envs=n)
     env, sim = run.env, run.env.base_env.sim
     td = env.reset()
-    per_episode, distances = np.zeros(n, dtype=int), []
+    per_episode, distances, details = np.zeros(n, dtype=int), [], []
     finished = np.zeros(n, dtype=bool)
+    before = sim.pedestrian_positions.reshape(n, -1, 2).copy()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(sim.events_cfg.time_limit):
-            td = env.step(run.parts.greedy(td))
+        for macro in range(sim.events_cfg.time_limit):
+            td = run.parts.greedy(td)
+            action = td["action"].reshape(n, -1)
+            action = (action.argmax(-1) if action.shape[-1] > 1 else action[:, 0]).numpy()
+            td = env.step(td)
             nxt = td["next"]
             collided = nxt["collision"].reshape(-1).numpy().astype(bool) & ~finished
             dog = nxt["gps"].reshape(n, -1).numpy()[:, :2]
-            peds = sim.pedestrian_positions.reshape(n, -1, 2)
-            nearest = np.linalg.norm(peds - dog[:, None, :], axis=-1).min(axis=1)
-            distances += nearest[collided].tolist()
+            heading = nxt["heading"].reshape(n, -1).numpy()
+            yaw = np.arctan2(heading[:, 1], heading[:, 0]) if heading.shape[1] == 2 else heading[:, 0]
+            peds = sim.pedestrian_positions.reshape(n, -1, 2).copy()
+            gap = np.linalg.norm(peds - dog[:, None, :], axis=-1)
+            which = gap.argmin(axis=1)
+            distances += gap.min(axis=1)[collided].tolist()
+            for i in np.flatnonzero(collided):
+                rel = peds[i, which[i]] - dog[i]
+                bearing = (np.degrees(np.arctan2(rel[1], rel[0]) - yaw[i]) + 180) % 360 - 180
+                moved = np.linalg.norm(peds[i, which[i]] - before[i, which[i]])
+                details.append((i, macro, which[i], gap[i, which[i]], bearing, moved, action[i]))
+            before = peds
             per_episode += collided
             finished |= nxt["done"].reshape(-1).numpy()
             if finished.all():
@@ -54,6 +70,10 @@ def main(argv=None) -> None:
     print(f"{len(d)} collision macros; nearest pedestrian within 0.45 m: {(d < 0.45).sum()}, 0.45-0.7 m: "
           f"{((d >= 0.45) & (d < 0.7)).sum()}, farther: {(d >= 0.7).sum()}")
     print("distances (m):", np.round(np.sort(d), 2).tolist())
+    if args.detail:
+        for episode, macro, which, gap, bearing, moved, action in details:
+            print(f"episode {episode:2d} macro {macro:3d} pedestrian {which} at {gap:.2f} m, bearing {bearing:4.0f} "
+                  f"deg, moved {moved:.3f} m, action {action}")
 
 
 if __name__ == "__main__":
