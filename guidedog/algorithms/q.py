@@ -35,8 +35,7 @@ class QConfig(NavigationConfig):
                              minimum=0)
     gamma: float = option(0.99, "discount", minimum=0, maximum=1)
     alpha: float = option(0.2, "Q-table step size at frame 0")
-    alpha_end: float = option(0.005, "step size after alpha_frames (0.02 before: its greedy table flipped between "
-                                     "evaluations 10k frames apart to the end, docs/results.md)")
+    alpha_end: float = option(0.02, "step size after alpha_frames")
     alpha_frames: int = option(100_000, "frames over which alpha anneals linearly")
     visit_steps: bool = option(False, "floor each (state, action)'s step size at 1 / (its updates + 1): a pair "
                                       "first tried late moves to its target at once instead of creeping from init "
