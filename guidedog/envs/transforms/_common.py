@@ -35,6 +35,14 @@ def check_finite(name: str, value: float) -> float:
     return value
 
 
+def check_distance(name: str, value: float) -> float:
+    """A finite distance in metres, >= 0 (margins, ranges, start distances)."""
+    value = check_finite(name, value)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0 metres, got {value}")
+    return value
+
+
 def reset_mask(tensordict: TensorDictBase | None, reset_key: NestedKey, shape: torch.Size) -> torch.Tensor:
     """The sub-envs being reset as a bool ``shape`` (= batch + (1,)) mask; no "_reset" entry means all of them."""
     mask = None if tensordict is None else tensordict.get(reset_key, None)

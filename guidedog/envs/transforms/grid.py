@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 
 from guidedog.envs.layout import Layout
-from guidedog.envs.transforms._common import DerivedObservation, as_float32, require
+from guidedog.envs.transforms._common import DerivedObservation, as_float32, check_distance, require
 
 __all__ = ["GridDiscretisation"]
 
@@ -64,11 +64,9 @@ class GridDiscretisation(DerivedObservation):
                 f"GridDiscretisation takes in_keys (position, heading) and out_keys (cell, heading_bin, state); "
                 f"got {in_keys} and {out_keys}"
             )
-        if not (math.isfinite(obstacle_range) and obstacle_range >= 0):
-            raise ValueError(f"obstacle_range must be >= 0 metres (0: off), got {obstacle_range}")
         if not 0 <= obstacle_arc <= math.pi:
             raise ValueError(f"obstacle_arc must be in [0, pi] radians, got {obstacle_arc}")
-        self.obstacle_range = float(obstacle_range)
+        self.obstacle_range = check_distance("obstacle_range", obstacle_range)  # 0: off
         self.obstacle_arc = float(obstacle_arc)
         if self.obstacle_range:
             in_keys, out_keys = [*in_keys, lidar_key], [*out_keys, obstacle_key]

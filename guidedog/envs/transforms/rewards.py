@@ -15,7 +15,7 @@ from torchrl.envs.transforms import Transform
 
 from guidedog.envs.events import ThesisReward
 from guidedog.envs.layout import Layout
-from guidedog.envs.transforms._common import as_float32, as_keys, check_finite, require
+from guidedog.envs.transforms._common import as_float32, as_keys, check_distance, check_finite, require
 
 __all__ = ["ClearanceReward", "GuideDogReward", "HandlerReward", "ProgressReward"]
 
@@ -98,9 +98,7 @@ class GuideDogReward(_EventReward):
         if scheme is not None and not isinstance(scheme, ThesisReward):
             raise TypeError(f"scheme must be a ThesisReward, got {type(scheme).__name__}")
         self.scheme = scheme if scheme is not None else ThesisReward()
-        self.start_distance = check_finite("start_distance", start_distance)
-        if self.start_distance < 0:
-            raise ValueError(f"start_distance must be >= 0 metres, got {start_distance}")
+        self.start_distance = check_distance("start_distance", start_distance)
 
     @classmethod
     def from_layout(cls, layout: Layout, scheme: ThesisReward | None = None, **kwargs) -> GuideDogReward:
@@ -231,10 +229,8 @@ class HandlerReward(_AddedReward):
         super().__init__(in_keys=[collision_key, clearance_key, tension_key], out_keys=[out_key])
         self.collision = check_finite("collision", collision)
         self.clearance = check_finite("clearance", clearance)
-        self.margin = check_finite("margin", margin)
+        self.margin = check_distance("margin", margin)
         self.tension = check_finite("tension", tension)
-        if self.margin < 0:
-            raise ValueError(f"margin must be >= 0 metres, got {margin}")
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         where = "next tensordict (the step's handler keys: is the handler on?)"
@@ -264,9 +260,7 @@ class ClearanceReward(_AddedReward):
                  out_key: NestedKey = "reward"):
         super().__init__(in_keys=[lidar_key], out_keys=[out_key])
         self.weight = check_finite("weight", weight)
-        self.margin = check_finite("margin", margin)
-        if self.margin < 0:
-            raise ValueError(f"margin must be >= 0 metres, got {margin}")
+        self.margin = check_distance("margin", margin)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         lidar = require(next_tensordict, self.in_keys[0], self, "next tensordict (the post-step scan)")
