@@ -215,6 +215,8 @@ def test_average_frames_makes_the_greedy_policy_read_the_average_and_only_for_q(
     # 32 frames a batch, 1 online + 4 replayed updates: forgets 1/e over 20k frames = 3125 updates
     assert average_rate(cfg) == pytest.approx(1 - math.exp(-1 / 3125))
     assert average_rate(algo.config_cls()) == 0.0
+    two = apply_overrides(algo.config_cls(layout="simple", body="fast"), ["average_frames=20000", "num_workers=2"])
+    assert average_rate(two) == pytest.approx(1 - math.exp(-2 / 3125))  # two processes: 64 frames a batch
     env = build_env(cfg, algo, resolve_layout("simple"), 2, 0, curriculum=False)
     parts = algo.build(cfg, env)
     assert isinstance(parts.greedy[0], QTableAverage) and parts.loss.average_rate == average_rate(cfg)

@@ -76,13 +76,15 @@ def transforms(cfg: QConfig, layout) -> list:
 
 
 def average_rate(cfg: QConfig) -> float:
-    """The table average's step per update for ``cfg.average_frames``: a batch of ``num_envs`` frames makes one
-    online update and ``updates_per_batch`` replayed ones, and the average forgets by ``1/e`` over
-    ``average_frames`` frames (0: no average)."""
+    """The table average's step per update for ``cfg.average_frames``: a batch makes one online update and
+    ``updates_per_batch`` replayed ones, and the average forgets by ``1/e`` over ``average_frames`` frames (0: no
+    average). A batch holds one step of every collecting env: ``num_envs`` robots in each of ``num_workers``
+    processes, or of ``num_collectors`` Ray actors (the collector rounds each share up to whole env steps)."""
     if not cfg.average_frames:
         return 0.0
     updates = 1 + (cfg.updates_per_batch if cfg.replay_size > 0 else 0)
-    return -math.expm1(-cfg.num_envs / (cfg.average_frames * updates))
+    collectors = cfg.num_collectors if cfg.collector == "ray" else cfg.num_workers
+    return -math.expm1(-cfg.num_envs * collectors / (cfg.average_frames * updates))
 
 
 def build(cfg: QConfig, env) -> OffPolicyParts:
