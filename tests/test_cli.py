@@ -4,15 +4,14 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from scripts import ROOT  # tests/scripts.py
 
 from guidedog.cli import main
 from guidedog.training import train
 from guidedog.training.run_folder import RunFolder
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(layout="simple", num_envs=4, time_limit=12, eval_episodes=1, progress=False, media=False)
 
 

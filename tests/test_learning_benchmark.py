@@ -2,11 +2,9 @@
 
 import json
 import runpy
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from scripts import ROOT  # tests/scripts.py
 
 
 @pytest.fixture(scope="module")

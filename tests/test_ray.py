@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from scripts import ROOT  # tests/scripts.py
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType
 
@@ -31,7 +32,6 @@ from guidedog.envs import resolve_layout
 from guidedog.training.envs import build_env
 from guidedog.training.hooks import ResetProbability
 
-ROOT = Path(__file__).resolve().parents[1]
 HAS_RAY = __import__("importlib").util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install -e .[ray])")
 TINY = ["num_envs=4", "time_limit=10", "eval_episodes=1", "media=false"]
