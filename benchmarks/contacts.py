@@ -1,6 +1,6 @@
 """Where a policy's collisions happen: next to a pedestrian or away from every pedestrian (at a wall).
 
-    python benchmarks/contacts.py RUN [--episodes 25] [--checkpoint last] [--detail]
+    python benchmarks/contacts.py RUN [--episodes 25] [--checkpoint last] [--detail] [--handler]
 
 Plays the run's greedy policy from the fixed start for ``--episodes`` episodes (one per sub-env, the evaluation
 seeds of ``guidedog eval``) and, at every macro with a collision, measures the centre distance from the dog to
@@ -10,11 +10,18 @@ wall. A proxy: the contact sensors do not say what the dog touched. Prints the c
 and the distances; ``--detail`` also prints one line per collision macro: the episode, the macro, which
 pedestrian was nearest, its distance, its bearing from the dog's heading (degrees, counter-clockwise), how far
 it moved in that macro (0: it stopped for the dog) and the macro the dog chose.
+
+``--handler`` (issue 16; a run trained without the handler walks with one, its observation unchanged) does the
+same for the handler's collisions: at every macro where the handler touched something, the centre distance from
+the handler to the nearest pedestrian (bodies 0.2 m each: under 0.5 m it is likely that pedestrian, else a wall),
+and the maze cells where they happen, most first: a handler that keeps hitting one doorway edge shows up as one
+cell. Episodes free of handler collisions are what team success needs.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 
 import numpy as np
 import torch
@@ -29,8 +36,11 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--checkpoint", default="last", choices=("last", "best"))
     parser.add_argument("--detail", action="store_true", help="one line per collision macro")
+    parser.add_argument("--handler", action="store_true", help="the handler's collisions (the handler on)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.handler:
+        return handler_contacts(args)
     n = args.episodes
     run = load_run(args.run, args.checkpoint, num_envs=n)
     env, sim = run.env, run.env.base_env.sim
@@ -74,6 +84,43 @@ def main(argv=None) -> None:
         for episode, macro, which, gap, bearing, moved, action in details:
             print(f"episode {episode:2d} macro {macro:3d} pedestrian {which} at {gap:.2f} m, bearing {bearing:4.0f} "
                   f"deg, moved {moved:.3f} m, action {action}")
+
+
+def handler_contacts(args) -> None:
+    """``--handler``: per episode the handler's collision macros; per macro the nearest pedestrian's distance and
+    the handler's cell."""
+    n = args.episodes
+    run = load_run(args.run, args.checkpoint, num_envs=n, handler=True)
+    env, sim = run.env, run.env.base_env.sim
+    td = env.reset()
+    per_episode, finished, details = np.zeros(n, dtype=int), np.zeros(n, dtype=bool), []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for macro in range(sim.events_cfg.time_limit):
+            td = env.step(run.parts.greedy(td))
+            nxt = td["next"]
+            hit = nxt["handler_collision"].reshape(-1).numpy().astype(bool) & ~finished
+            handler = sim.handler_positions
+            gap = np.linalg.norm(sim.pedestrian_positions.reshape(n, -1, 2) - handler[:, None], axis=-1).min(axis=1)
+            cells = sim.layout.world_to_cell(handler)
+            details += [(i, macro, gap[i], tuple(int(c) for c in cells[i]), handler[i]) for i in np.flatnonzero(hit)]
+            per_episode += hit
+            finished |= nxt["done"].reshape(-1).numpy()
+            if finished.all():
+                break
+            td = step_mdp(td)
+    env.close()
+    near = np.array([d[2] for d in details]) < 0.5
+    print(f"handler collision macros per episode: {per_episode.tolist()}; episodes without one: "
+          f"{(per_episode == 0).sum()} of {n}")
+    print(f"{len(details)} handler collision macros; nearest pedestrian within 0.5 m of the handler: {near.sum()}, "
+          f"farther (a wall): {(~near).sum()}")
+    places = Counter((d[3], bool(d[2] < 0.5)) for d in details)
+    print("cells (row, col) with the most, (w: wall, p: pedestrian):",
+          ", ".join(f"{cell}{'p' if ped else 'w'} x{k}" for (cell, ped), k in places.most_common(10)))
+    if args.detail:
+        for episode, macro, gap, cell, xy in details:
+            print(f"episode {episode:2d} macro {macro:3d} handler at ({xy[0]:.2f}, {xy[1]:.2f}) m, cell {cell}, "
+                  f"nearest pedestrian {gap:.2f} m")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from scripts import ROOT, load_recipe  # tests/scripts.py
+from scripts import ROOT, load_benchmark, load_recipe  # tests/scripts.py
 from tensordict import TensorDict
 
 from guidedog.algorithms.ppo import PPOConfig
@@ -123,6 +123,25 @@ def test_eval_with_the_handler_of_a_policy_trained_without_it(plain_run, capsys)
     assert math.isfinite(result["handler_min_clearance"]) and result["peak_tension"] >= 0
     main(["eval", str(plain_run), "episodes=2", "seed=5", "num_envs=2"])  # without: today's numbers, no team
     assert "team success" not in capsys.readouterr().out
+
+
+def test_contacts_counts_the_handler_collisions_that_eval_counts(tmp_path, capsys):
+    """benchmarks/contacts.py --handler plays the same greedy episodes as `guidedog eval RUN` (the same seeds), so
+    its per-episode handler collision macros average to eval's handler_collisions; a handler too broad for the
+    start room (0.45 m) makes sure there are some."""
+    folder = tmp_path / "broad"
+    train("ppo", layout="dynamic", run_dir=str(folder), num_envs=2, time_limit=30, eval_episodes=1, progress=False,
+          media=False, total_frames=64, frames_per_batch=64, minibatch_size=32, epochs=1, body="fast", handler=True,
+          handler_radius=0.45, handler_length=1.0)
+    main(["eval", str(folder), "episodes=2", "num_envs=2"])
+    capsys.readouterr()
+    result = json.loads(next((folder / "eval").glob("*.json")).read_text())
+    load_benchmark("contacts").main([str(folder), "--handler", "--episodes", "2", "--detail"])
+    printed = capsys.readouterr().out
+    counts = json.loads(printed.split("per episode: ")[1].split(";")[0])
+    assert len(counts) == 2 and sum(counts) > 0
+    assert np.mean(counts) == pytest.approx(result["handler_collisions"])
+    assert printed.count("\nepisode ") == sum(counts)  # --detail: one line per handler collision macro
 
 
 def test_a_handler_run_has_media_and_handler_off_for_it_is_a_one_line_error(tmp_path):
