@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from dataclasses import dataclass
 
 from torchrl.envs import Compose
@@ -23,6 +24,8 @@ from guidedog.envs.transforms import (
 )
 
 _HANDLER = HandlerConfig()  # the handler's defaults, the world's own
+HANDLER_EVENTS = ("handler_collision", "near_miss")
+END_ON_EVENTS = ("collision", *HANDLER_EVENTS)  # the bool events end_on may end a training episode at
 
 
 @dataclass
@@ -93,6 +96,9 @@ class NavigationConfig(RunConfig):
     handler_clearance_margin: float = option(0.3, "handler: the clearance (m) below which that reward applies",
                                              minimum=0)
     handler_tension_reward: float = option(0.0, "handler: reward per metre of harness stretch (0: off)")
+    end_on: tuple[str, ...] = option((), "training episodes also end (terminated, as a failure) at the first macro "
+                                         "with any of these events: collision | handler_collision (handler on) | "
+                                         "near_miss (handler on); evaluations play whole episodes. Empty: off")
 
     def __post_init__(self):
         super().__post_init__()
@@ -114,6 +120,15 @@ class NavigationConfig(RunConfig):
                    if getattr(self, f)]
         if weights and not handler.on:
             raise ConfigError(f"config key {weights[0]!r} needs handler=on")
+        self.end_on = tuple(self.end_on)
+        for event in self.end_on:
+            if event not in END_ON_EVENTS:
+                close = difflib.get_close_matches(str(event), END_ON_EVENTS, n=1)
+                hint = f"; did you mean {close[0]}?" if close else ""
+                raise ConfigError(f"config key 'end_on': expected events among {' | '.join(END_ON_EVENTS)}, got "
+                                  f"{event!r}{hint}")
+            if event in HANDLER_EVENTS and not handler.on:
+                raise ConfigError(f"config key 'end_on': {event} needs handler=on")
         if handler.on and self.handler_observation and not set(HANDLER_OBSERVATION_KEYS) & set(keys):
             keys = keys + HANDLER_OBSERVATION_KEYS  # appended: a world without the handler keeps its sizes
         self.observation_keys = keys

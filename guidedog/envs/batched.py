@@ -34,6 +34,10 @@ class GuideDogEnv(EnvBase):
     a ``Categorical(len(Macro))`` macro index. Reward: the thesis scheme (:class:`~guidedog.envs.ThesisReward`;
     swap it with a reward transform).
 
+    ``end_on`` (bool event keys, e.g. ``("collision",)``): an episode also ends, terminated, at the first macro
+    with any of them, so a learner pays for a collision with the rest of the episode (training worlds only:
+    ``world_options`` passes the ``end_on`` config key when training).
+
     State key "reset_probability" (float32 ``(N, 1)`` in [0, 1]): the probability that a sub-env's episode
     starts at a curriculum cell (the reset distribution's mode says which) instead of the fixed start. Every
     reset reports the probability in force for each sub-env (0 when the mode is "start"). Given in the input of
@@ -53,6 +57,7 @@ class GuideDogEnv(EnvBase):
         num_threads: int | None = None,
         reset: ResetDistribution | dict | None = None,
         randomisation: Randomisation | dict | None = None,
+        end_on: tuple[str, ...] = (),
         **options,
     ):
         if isinstance(reset, dict):
@@ -62,6 +67,12 @@ class GuideDogEnv(EnvBase):
         self.sim = BatchedSimulator(layout, num_envs=num_envs, seed=seed, num_threads=num_threads, reset=reset,
                                     randomisation=randomisation, **options)
         super().__init__(device=device, batch_size=torch.Size([self.sim.num_envs]))
+        shapes = self.sim.observation_shapes
+        self.end_on = tuple(end_on)
+        for event in self.end_on:
+            if event not in shapes or shapes[event][1] != np.bool_:
+                events = [k for k, (_, dtype) in shapes.items() if dtype == np.bool_]
+                raise ValueError(f"end_on: {event!r} is not a bool event of this world ({', '.join(events)})")
         self._requested_probability: np.ndarray | None = None  # the last "reset_probability" input, per sub-env
         self._make_specs()
 
@@ -143,6 +154,9 @@ class GuideDogEnv(EnvBase):
                             f"{action.dtype}")
         self._remember_probability(tensordict)
         values = self.sim.step(action.reshape(self.sim.num_envs).cpu().numpy())
+        if self.end_on:  # the episode ends here, a termination (no bootstrap), the sub-env resets like any other
+            hit = np.logical_or.reduce([values[event] for event in self.end_on])
+            values = {**values, "terminated": values["terminated"] | hit, "truncated": values["truncated"] & ~hit}
         return self._to_tensordict(values, with_reward=True)
 
     def _set_seed(self, seed: int | None) -> None:

@@ -19,8 +19,9 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     """``make_env`` options of a run's env: curriculum starts (training only, at the schedule's frame-0
     probability, on the cells ``curriculum_cells`` names), ``train_time_limit`` for training episodes
     (evaluation episodes always get the full ``time_limit``), random goals (``goal=random``, training only:
-    evaluation keeps the layout's goal), how pedestrians give way, which body walks, the handler (when on) and,
-    with ``train_mazes``, the generated mazes training walks (a different one per sub-env)."""
+    evaluation keeps the layout's goal), ``end_on`` (training only: episodes end at those events), how
+    pedestrians give way, which body walks, the handler (when on) and, with ``train_mazes``, the generated mazes
+    training walks (a different one per sub-env)."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
     reset = {}
@@ -33,6 +34,8 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
                "body": cfg.body}
     if cfg.handler:  # only then: the world without a handler gets exactly the options it always got
         options.update(dataclasses.asdict(cfg.handler_config()))
+    if training and getattr(cfg, "end_on", ()):
+        options["end_on"] = tuple(cfg.end_on)
     if training and cfg.train_mazes:
         options.update(layouts=list(training_mazes(cfg.seed, cfg.train_mazes, cfg.maze_pedestrians)),
                        layout_every=cfg.layout_every)

@@ -1,0 +1,51 @@
+"""end_on: training episodes that end at an event (a collision, the handler's collision), evaluations whole."""
+
+import pytest
+import torch
+
+from guidedog.algorithms.ppo import PPOConfig
+from guidedog.config import ConfigError, apply_overrides
+from guidedog.envs import make_env
+from guidedog.training.envs import world_options
+
+
+def _play(env, actions):
+    """Step ``env`` with the given (T, N) macro indices, sub-envs reset as they end (TorchRL's auto-reset): the
+    per-step events and done flags."""
+    td, out = env.reset(), []
+    for a in actions:
+        td["action"] = a
+        td, after = env.step_and_maybe_reset(td)
+        out.append(td["next"].select("collision", "terminated", "truncated", "done").clone())
+        td = after
+    return torch.stack(out)
+
+
+def test_an_episode_ends_at_its_first_collision_only_with_end_on():
+    actions = torch.randint(0, 4, (120, 8), generator=torch.Generator().manual_seed(0))
+    plain = _play(make_env("simple", num_envs=8, seed=0, body="fast"), actions)
+    ended = _play(make_env("simple", num_envs=8, seed=0, body="fast", end_on=("collision",)), actions)
+    first = plain["collision"].squeeze(-1).float().argmax(0)  # each sub-env's first collision macro
+    hit = plain["collision"].squeeze(-1).any(0)
+    assert hit.sum() >= 2  # random macros walk into walls
+    for i in hit.nonzero().flatten():
+        t = int(first[i])
+        assert not plain["terminated"][t, i] and ended["terminated"][t, i] and ended["done"][t, i]
+        assert not ended["done"][:t, i].any()  # the same episode up to there: nothing else ended it
+    assert (ended["terminated"] | ~ended["collision"]).all()  # later episodes too: every collision ends one
+
+
+def test_a_bad_event_is_a_one_line_error():
+    with pytest.raises(ValueError, match="end_on: 'colision' is not a bool event"):
+        make_env("simple", num_envs=1, body="fast", end_on=("colision",))
+    with pytest.raises(ConfigError, match="did you mean collision"):
+        apply_overrides(PPOConfig(), ["end_on=[colision]"])
+    with pytest.raises(ConfigError, match="handler_collision needs handler=on"):
+        apply_overrides(PPOConfig(), ["end_on=[handler_collision]"])
+
+
+def test_only_training_worlds_end_early():
+    cfg = apply_overrides(PPOConfig(layout="dynamic"), ["handler=on", "end_on=[collision,handler_collision]"])
+    assert world_options(cfg, curriculum=False, training=True)["end_on"] == ("collision", "handler_collision")
+    assert "end_on" not in world_options(cfg, curriculum=False, training=False)
+    assert "end_on" not in world_options(PPOConfig(), curriculum=False, training=True)  # off: the old options
