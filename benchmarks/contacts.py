@@ -29,6 +29,28 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from guidedog.training.evaluation import load_run
 
+NEAR_HANDLER = 0.5  # m, handler centre to pedestrian centre: bodies of 0.2 m each, so closer is likely a contact
+
+
+def greedy_steps(run, n: int):
+    """Play ``run``'s greedy policy in its ``n`` sub-envs until every first episode ends: yields ``(macro, td,
+    finished)`` after each step (``td["action"]``, ``td["next"]``; ``finished``: the sub-envs whose episode ended
+    before this macro, whose events no longer count), then closes the env."""
+    env = run.env
+    td = env.reset()
+    finished = np.zeros(n, dtype=bool)
+    try:
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            for macro in range(env.base_env.sim.events_cfg.time_limit):
+                td = env.step(run.parts.greedy(td))
+                yield macro, td, finished.copy()
+                finished |= td["next", "done"].reshape(-1).numpy()
+                if finished.all():
+                    break
+                td = step_mdp(td)
+    finally:
+        env.close()
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -43,38 +65,28 @@ def main(argv=None) -> None:
         return handler_contacts(args)
     n = args.episodes
     run = load_run(args.run, args.checkpoint, num_envs=n)
-    env, sim = run.env, run.env.base_env.sim
-    td = env.reset()
+    sim = run.env.base_env.sim
     per_episode, distances, details = np.zeros(n, dtype=int), [], []
-    finished = np.zeros(n, dtype=bool)
     before = sim.pedestrian_positions.reshape(n, -1, 2).copy()
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for macro in range(sim.events_cfg.time_limit):
-            td = run.parts.greedy(td)
-            action = td["action"].reshape(n, -1)
-            action = (action.argmax(-1) if action.shape[-1] > 1 else action[:, 0]).numpy()
-            td = env.step(td)
-            nxt = td["next"]
-            collided = nxt["collision"].reshape(-1).numpy().astype(bool) & ~finished
-            dog = nxt["gps"].reshape(n, -1).numpy()[:, :2]
-            heading = nxt["heading"].reshape(n, -1).numpy()
-            yaw = np.arctan2(heading[:, 1], heading[:, 0]) if heading.shape[1] == 2 else heading[:, 0]
-            peds = sim.pedestrian_positions.reshape(n, -1, 2).copy()
-            gap = np.linalg.norm(peds - dog[:, None, :], axis=-1)
-            which = gap.argmin(axis=1)
-            distances += gap.min(axis=1)[collided].tolist()
-            for i in np.flatnonzero(collided):
-                rel = peds[i, which[i]] - dog[i]
-                bearing = (np.degrees(np.arctan2(rel[1], rel[0]) - yaw[i]) + 180) % 360 - 180
-                moved = np.linalg.norm(peds[i, which[i]] - before[i, which[i]])
-                details.append((i, macro, which[i], gap[i, which[i]], bearing, moved, action[i]))
-            before = peds
-            per_episode += collided
-            finished |= nxt["done"].reshape(-1).numpy()
-            if finished.all():
-                break
-            td = step_mdp(td)
-    env.close()
+    for macro, td, finished in greedy_steps(run, n):
+        action = td["action"].reshape(n, -1)
+        action = (action.argmax(-1) if action.shape[-1] > 1 else action[:, 0]).numpy()
+        nxt = td["next"]
+        collided = nxt["collision"].reshape(-1).numpy().astype(bool) & ~finished
+        dog = nxt["gps"].reshape(n, -1).numpy()[:, :2]
+        heading = nxt["heading"].reshape(n, -1).numpy()
+        yaw = np.arctan2(heading[:, 1], heading[:, 0]) if heading.shape[1] == 2 else heading[:, 0]
+        peds = sim.pedestrian_positions.reshape(n, -1, 2).copy()
+        gap = np.linalg.norm(peds - dog[:, None, :], axis=-1)
+        which = gap.argmin(axis=1)
+        distances += gap.min(axis=1)[collided].tolist()
+        for i in np.flatnonzero(collided):
+            rel = peds[i, which[i]] - dog[i]
+            bearing = (np.degrees(np.arctan2(rel[1], rel[0]) - yaw[i]) + 180) % 360 - 180
+            moved = np.linalg.norm(peds[i, which[i]] - before[i, which[i]])
+            details.append((i, macro, which[i], gap[i, which[i]], bearing, moved, action[i]))
+        before = peds
+        per_episode += collided
     d = np.array(distances)
     print(f"collision macros per episode: {per_episode.tolist()}")
     print(f"{len(d)} collision macros; nearest pedestrian within 0.45 m: {(d < 0.45).sum()}, 0.45-0.7 m: "
@@ -91,30 +103,21 @@ def handler_contacts(args) -> None:
     the handler's cell."""
     n = args.episodes
     run = load_run(args.run, args.checkpoint, num_envs=n, handler=True)
-    env, sim = run.env, run.env.base_env.sim
-    td = env.reset()
-    per_episode, finished, details = np.zeros(n, dtype=int), np.zeros(n, dtype=bool), []
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for macro in range(sim.events_cfg.time_limit):
-            td = env.step(run.parts.greedy(td))
-            nxt = td["next"]
-            hit = nxt["handler_collision"].reshape(-1).numpy().astype(bool) & ~finished
-            handler = sim.handler_positions
-            gap = np.linalg.norm(sim.pedestrian_positions.reshape(n, -1, 2) - handler[:, None], axis=-1).min(axis=1)
-            cells = sim.layout.world_to_cell(handler)
-            details += [(i, macro, gap[i], tuple(int(c) for c in cells[i]), handler[i]) for i in np.flatnonzero(hit)]
-            per_episode += hit
-            finished |= nxt["done"].reshape(-1).numpy()
-            if finished.all():
-                break
-            td = step_mdp(td)
-    env.close()
-    near = np.array([d[2] for d in details]) < 0.5
+    sim = run.env.base_env.sim
+    per_episode, details = np.zeros(n, dtype=int), []
+    for macro, td, finished in greedy_steps(run, n):
+        hit = td["next", "handler_collision"].reshape(-1).numpy().astype(bool) & ~finished
+        handler = sim.handler_positions
+        gap = np.linalg.norm(sim.pedestrian_positions.reshape(n, -1, 2) - handler[:, None], axis=-1).min(axis=1)
+        cells = sim.layout.world_to_cell(handler)
+        details += [(i, macro, gap[i], tuple(int(c) for c in cells[i]), handler[i]) for i in np.flatnonzero(hit)]
+        per_episode += hit
+    near = np.array([d[2] < NEAR_HANDLER for d in details], dtype=bool)
     print(f"handler collision macros per episode: {per_episode.tolist()}; episodes without one: "
           f"{(per_episode == 0).sum()} of {n}")
-    print(f"{len(details)} handler collision macros; nearest pedestrian within 0.5 m of the handler: {near.sum()}, "
-          f"farther (a wall): {(~near).sum()}")
-    places = Counter((d[3], bool(d[2] < 0.5)) for d in details)
+    print(f"{len(details)} handler collision macros; nearest pedestrian within {NEAR_HANDLER} m of the handler: "
+          f"{near.sum()}, farther (a wall): {(~near).sum()}")
+    places = Counter((d[3], bool(ped)) for d, ped in zip(details, near, strict=True))
     print("cells (row, col) with the most, (w: wall, p: pedestrian):",
           ", ".join(f"{cell}{'p' if ped else 'w'} x{k}" for (cell, ped), k in places.most_common(10)))
     if args.detail:
