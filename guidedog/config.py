@@ -26,7 +26,7 @@ class ConfigError(ValueError):
 def option(default, help: str = "", *, choices: tuple | None = None, minimum: float | None = None,  # noqa: A002
            maximum: float | None = None, **kwargs):
     """A dataclass field with a help text shown by ``--help``; ``choices``, ``minimum`` and ``maximum`` (of a
-    number, or of every number in a list) are checked whenever a config is made, so a bad value is a
+    value, or of every item in a list) are checked whenever a config is made, so a bad value is a
     :class:`ConfigError` naming the key, before anything runs."""
     metadata = {"help": help, "choices": choices, "minimum": minimum, "maximum": maximum}
     if isinstance(default, list | dict | set):
@@ -41,13 +41,14 @@ class Validated:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             choices, minimum = f.metadata.get("choices"), f.metadata.get("minimum")
-            if choices is not None and value not in choices:
-                close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
-                hint = f"; did you mean {close[0]}?" if close else ""
-                raise ConfigError(f"config key {f.name!r}: expected one of {' | '.join(map(str, choices))}, "
-                                  f"got {value!r}{hint}")
-            numbers = list(value) if isinstance(value, list | tuple) else [value]
-            for number in (v for v in numbers if isinstance(v, int | float) and not isinstance(v, bool)):
+            items = list(value) if isinstance(value, list | tuple) else [value]  # a list key: each of its items
+            for item in items if choices is not None else []:
+                if item not in choices:
+                    close = difflib.get_close_matches(str(item), [str(c) for c in choices], n=1)
+                    hint = f"; did you mean {close[0]}?" if close else ""
+                    raise ConfigError(f"config key {f.name!r}: expected one of {' | '.join(map(str, choices))}, "
+                                      f"got {item!r}{hint}")
+            for number in (v for v in items if isinstance(v, int | float) and not isinstance(v, bool)):
                 if minimum is not None and not number >= minimum:
                     raise ConfigError(f"config key {f.name!r}: must be >= {minimum}, got {value!r}")
                 maximum = f.metadata.get("maximum")

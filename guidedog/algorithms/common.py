@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from dataclasses import dataclass
 
 from torchrl.envs import Compose
@@ -98,7 +97,8 @@ class NavigationConfig(RunConfig):
     handler_tension_reward: float = option(0.0, "handler: reward per metre of harness stretch (0: off)")
     end_on: tuple[str, ...] = option((), "training episodes also end (terminated, as a failure) at the first macro "
                                          "with any of these events: collision | handler_collision (handler on) | "
-                                         "near_miss (handler on); evaluations play whole episodes. Empty: off")
+                                         "near_miss (handler on); evaluations play whole episodes. Empty: off",
+                                     choices=END_ON_EVENTS)
 
     def __post_init__(self):
         super().__post_init__()
@@ -120,13 +120,8 @@ class NavigationConfig(RunConfig):
                    if getattr(self, f)]
         if weights and not handler.on:
             raise ConfigError(f"config key {weights[0]!r} needs handler=on")
-        self.end_on = tuple(self.end_on)
+        self.end_on = tuple(self.end_on)  # each one of END_ON_EVENTS: checked with the other choices
         for event in self.end_on:
-            if event not in END_ON_EVENTS:
-                close = difflib.get_close_matches(str(event), END_ON_EVENTS, n=1)
-                hint = f"; did you mean {close[0]}?" if close else ""
-                raise ConfigError(f"config key 'end_on': expected events among {' | '.join(END_ON_EVENTS)}, got "
-                                  f"{event!r}{hint}")
             if event in HANDLER_EVENTS and not handler.on:
                 raise ConfigError(f"config key 'end_on': {event} needs handler=on")
         if handler.on and self.handler_observation and not set(HANDLER_OBSERVATION_KEYS) & set(keys):

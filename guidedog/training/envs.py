@@ -34,7 +34,7 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
                "body": cfg.body}
     if cfg.handler:  # only then: the world without a handler gets exactly the options it always got
         options.update(dataclasses.asdict(cfg.handler_config()))
-    if training and getattr(cfg, "end_on", ()):
+    if training and cfg.end_on:
         options["end_on"] = tuple(cfg.end_on)
     if training and cfg.train_mazes:
         options.update(layouts=list(training_mazes(cfg.seed, cfg.train_mazes, cfg.maze_pedestrians)),
