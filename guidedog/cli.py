@@ -33,7 +33,8 @@ class EvalConfig(Validated):
                              "(heldout_static, heldout_dynamic): one episode on each of its mazes, episodes of them")
     seed: int = option(-1, "env seed (-1: the run's seed + 20000, streams training never used)")
     num_envs: int = option(25, "robots evaluated at once", minimum=1)
-    body: str = option("", "the walker evaluated: quadruped | fast (default: the run's own)",
+    body: str = option("", "the walker evaluated: quadruped | fast (default: the run's eval_body, the quadruped "
+                                "unless it said otherwise)",
                        choices=("", "quadruped", "fast"))
     handler: str = option("", "on: the handler walks behind the dog (a policy trained without one keeps its "
                               "observation; docs/handler.md) | off | empty: the run's own", choices=("", "on", "off"))

@@ -34,6 +34,14 @@ def option(default, help: str = "", *, choices: tuple | None = None, minimum: fl
     return field(default=default, metadata=metadata, **kwargs)
 
 
+def redefault(base: type, name: str, default, help: str | None = None):  # noqa: A002
+    """``base``'s field ``name`` with another default (and, given, another help text), its checks kept: a
+    subclass's measured default without restating the key."""
+    meta = next(f for f in dataclasses.fields(base) if f.name == name).metadata
+    return option(default, meta["help"] if help is None else help, choices=meta["choices"],
+                  minimum=meta["minimum"], maximum=meta["maximum"])
+
+
 class Validated:
     """Checks every field's ``choices``, ``minimum`` and ``maximum`` (see :func:`option`) after ``__init__``."""
 

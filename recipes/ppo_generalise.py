@@ -24,6 +24,7 @@ DEFAULTS = dict(
     collision_reward=-0.2, num_envs=256,
     frames_per_batch=8192, minibatch_size=2048, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
     lr_end=0.0,  # measured so (docs/generalisation.md); ppo's default now ends at 1e-4
+    end_on=(),  # and without ppo's end-at-a-collision default
 )
 
 if __name__ == "__main__":

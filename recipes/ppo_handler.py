@@ -42,7 +42,8 @@ from guidedog.training.envs import uses_curriculum, world_options
 
 DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collision_reward=-0.5,
                 handler_clearance_reward=-1.0, handler_clearance_margin=0.15,
-                lr_end=0.0)  # measured so (docs/handler.md); ppo's default now ends at 1e-4
+                lr_end=0.0,  # measured so (docs/handler.md); ppo's default now ends at 1e-4
+                body="quadruped", num_envs=32, total_frames=300_000, end_on=())  # and before ppo's fast-body defaults
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):

@@ -48,4 +48,4 @@ def test_only_training_worlds_end_early():
     cfg = apply_overrides(PPOConfig(layout="dynamic"), ["handler=on", "end_on=[collision,handler_collision]"])
     assert world_options(cfg, curriculum=False, training=True)["end_on"] == ("collision", "handler_collision")
     assert "end_on" not in world_options(cfg, curriculum=False, training=False)
-    assert "end_on" not in world_options(PPOConfig(), curriculum=False, training=True)  # off: the old options
+    assert "end_on" not in world_options(PPOConfig(end_on=()), curriculum=False, training=True)  # off: the old options

@@ -20,7 +20,7 @@ def test_a_run_starts_from_another_runs_weights_on_another_body(tmp_path):
     train("ppo", total_frames=64, run_dir=str(source), body="fast", **TINY)
     weights = load_checkpoint(source)["modules"]["actor_critic"]
     cfg = get_algorithm("ppo").default_config(total_frames=64, run_dir=str(tmp_path / "quad"), init_from=str(source),
-                                              **TINY)
+                                              body="quadruped", **TINY)
     trainer, folder = make_trainer(cfg)
     try:
         loaded = trainer.modules["actor_critic"].state_dict()  # built, not trained: the source's weights

@@ -71,6 +71,9 @@ class NavigationConfig(RunConfig):
                                     "moved per macro as the quadruped's macros move it, ~50x the experience per "
                                     "second; evaluate on the quadruped with guidedog eval RUN body=quadruped)",
                        choices=BODIES)
+    eval_body: str = option("quadruped", "the walker of every evaluation (periodic, final, media, guidedog eval): "
+                                         "quadruped (what results count on, whatever body trained) | fast | same "
+                                         "(the training body)", choices=(*BODIES, "same"))
     handler: bool = option(False, "the person at the other end of the harness walks behind the dog (docs/handler.md): "
                                   "its observation keys, events, team success; on | off")
     handler_radius: float = option(_HANDLER.handler_radius, "handler: its body's radius (m)")

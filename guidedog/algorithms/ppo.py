@@ -12,18 +12,27 @@ from torchrl.objectives.value import GAE
 from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
-from guidedog.config import ConfigError, option
+from guidedog.config import ConfigError, option, redefault
 from guidedog.modules import RECURRENT_KEYS, make_actor_critic, make_recurrent_actor_critic, recurrent_transforms
 
 
 @dataclass
 class PPOConfig(NavigationConfig):
-    """Defaults measured on both mazes (docs/results.md). Curriculum starts lie on any free cell, not only on the
-    A* route: a policy that also reads the goal vector learns "head for the goal" and, started only on the route,
-    never learns the side regions of `simple` that lie towards the goal through a wall (seed 1 looped there)."""
+    """Defaults measured on both mazes (docs/results.md). Training walks the fast body and every evaluation the
+    quadruped: 600k fast-body frames take 3-5 minutes, a third of the quadruped's 300k, and its policies transfer
+    (docs/mazes.md, the fast body). A training episode ends at its first collision (``end_on``): with only the
+    progress reward's -1, `dynamic` ended at 79% collision-free; ending there, at 84-93% on every seed.
+    Curriculum starts lie on any free cell, not only on the A* route: a policy that also reads the goal vector
+    learns "head for the goal" and, started only on the route, never learns the side regions of `simple` that lie
+    towards the goal through a wall (seed 1 looped there)."""
 
-    total_frames: int = option(300_000, "macro-steps to train for (about 8 minutes on 2 cores)",
+    total_frames: int = option(600_000, "macro-steps to train for (3-5 minutes on 2 cores on the fast body)",
                                minimum=1)
+    num_envs: int = redefault(NavigationConfig, "num_envs", 64)
+    body: str = redefault(NavigationConfig, "body", "fast", "the walker trained on: fast (default; the quadruped's "
+                          "macros moved as a box, ~50x the experience per second, while every evaluation walks "
+                          "the quadruped: eval_body) | quadruped (the physics robot)")
+    end_on: tuple[str, ...] = redefault(NavigationConfig, "end_on", ("collision",))
     curriculum_start: float = option(0.8, "probability of a curriculum start (a random free cell) at frame 0")
     curriculum_end: float = option(0.2, "... at frame curriculum_frames (fixed-start evaluation is unaffected)")
     curriculum_frames: int = option(250_000, "frames over which the start curriculum anneals")

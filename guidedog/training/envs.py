@@ -20,8 +20,8 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     probability, on the cells ``curriculum_cells`` names), ``train_time_limit`` for training episodes
     (evaluation episodes always get the full ``time_limit``), random goals (``goal=random``, training only:
     evaluation keeps the layout's goal), ``end_on`` (training only: episodes end at those events), how
-    pedestrians give way, which body walks, the handler (when on) and, with ``train_mazes``, the generated mazes
-    training walks (a different one per sub-env)."""
+    pedestrians give way, which body walks (``body`` in training, ``eval_body`` in evaluations), the handler
+    (when on) and, with ``train_mazes``, the generated mazes training walks (a different one per sub-env)."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
     reset = {}
@@ -31,7 +31,7 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
         reset.update(goal="random", min_goal_distance=cfg.min_goal_distance)
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
     options = {"time_limit": time_limit, "reset": reset or None, "pedestrian_avoidance": cfg.pedestrian_avoidance,
-               "body": cfg.body}
+               "body": cfg.body if training else evaluation_body(cfg)}
     if cfg.handler:  # only then: the world without a handler gets exactly the options it always got
         options.update(dataclasses.asdict(cfg.handler_config()))
     if training and cfg.end_on:
@@ -40,6 +40,11 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
         options.update(layouts=list(training_mazes(cfg.seed, cfg.train_mazes, cfg.maze_pedestrians)),
                        layout_every=cfg.layout_every)
     return options
+
+
+def evaluation_body(cfg) -> str:
+    """The body an evaluation env walks: ``eval_body``, or the training body when it says ``same``."""
+    return cfg.body if cfg.eval_body == "same" else cfg.eval_body
 
 
 @functools.lru_cache(maxsize=4)

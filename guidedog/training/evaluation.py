@@ -16,7 +16,7 @@ from guidedog.envs import resolve_layout
 from guidedog.logging import to_jsonable
 from guidedog.logging.records import HANDLER_STATS, shortest_route, team_success
 from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
-from guidedog.training.envs import EVAL_SEED_OFFSET, build_env
+from guidedog.training.envs import EVAL_SEED_OFFSET, build_env, evaluation_body
 from guidedog.training.run_folder import RunFolder, RunFolderError
 
 EPISODE_KEYS = ("return", "steps", "collisions", "fell", "reached_goal", "timed_out", "diverged", "path_length",
@@ -118,11 +118,12 @@ class LoadedRun:
 def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
              num_envs: int = 1, body: str | None = None, handler: bool | None = None) -> LoadedRun:
     """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
-    saw; with ``body``, default the run's own, e.g. the quadruped for a policy trained on the fast body) and parts
-    from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed`` defaults to the run's
-    seed + 20000: streams no training or periodic evaluation used. ``handler=True`` puts the handler (the run's
-    own handler keys) in the world of a policy trained without one, its observation unchanged: how much the
-    handler changes the task; ``False`` for a run trained with one is an error (its policy observes it)."""
+    saw; with ``body``, default the run's ``eval_body``: the quadruped, also for a policy trained on the fast
+    body) and parts from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed``
+    defaults to the run's seed + 20000: streams no training or periodic evaluation used. ``handler=True`` puts
+    the handler (the run's own handler keys) in the world of a policy trained without one, its observation
+    unchanged: how much the handler changes the task; ``False`` for a run trained with one is an error (its
+    policy observes it)."""
     folder = RunFolder(run_dir)
     if not folder.config_path.is_file():
         raise RunFolderError(f"{str(run_dir)!r} is not a run folder (no config.json)")
@@ -130,8 +131,7 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
         raise ValueError(f"checkpoint must be 'last' or 'best', got {checkpoint!r}")
     algorithm = get_algorithm(json.loads(folder.config_path.read_text()).get("algorithm", ""))
     cfg = folder.read_config(algorithm.config_cls)
-    if body:
-        cfg = dataclasses.replace(cfg, body=body)
+    cfg = dataclasses.replace(cfg, body=body or evaluation_body(cfg), eval_body="same")  # cfg.body: what walks
     if handler and not getattr(cfg, "handler", False):
         cfg = cfg.with_handler()
     elif handler is False and getattr(cfg, "handler", False):
