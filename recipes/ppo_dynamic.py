@@ -1,7 +1,7 @@
 """PPO in the `dynamic` maze (walls and five moving pedestrians): the main job, composed from the library's parts.
 
     python recipes/ppo_dynamic.py [key=value ...]                 # --help lists every key; layout=simple too
-    python recipes/ppo_dynamic.py resume=runs/ppo_dynamic_s0 total_frames=600000
+    python recipes/ppo_dynamic.py resume=runs/ppo_dynamic_s0 total_frames=1200000
 """
 
 import functools
