@@ -33,3 +33,15 @@ def test_a_fast_body_run_is_evaluated_on_the_quadruped(tmp_path):
     assert quadruped["body"] == "quadruped" and quadruped["json"].endswith("simple_last_s20000.json")
     fast = evaluate_run(run, episodes=1, body="fast")
     assert fast["body"] == "fast" and fast["json"].endswith("simple_fast_last_s20000.json")
+
+
+def test_a_redefaulted_key_keeps_its_checks():
+    import pytest
+
+    from guidedog.config import ConfigError
+
+    assert PPOConfig().end_on == ("collision",) and DQNConfig().end_on == ()
+    with pytest.raises(ConfigError, match="did you mean collision"):
+        PPOConfig(end_on=("colision",))
+    with pytest.raises(ConfigError, match="'body'"):
+        PPOConfig(body="box")
