@@ -3,20 +3,21 @@ and the baseline: a policy trained without a handler, evaluated with one.
 
     python benchmarks/handler.py [--seeds 3] [--episodes 100] [--out runs/handler] [--warmup-frames 300000]
         [--baseline runs/ppo_dynamic_s0 ...] [--recipe recipes/ppo_handler.py] [--set key=value ...]
+        [--finetune-set key=value ...]
 
 Each seed trains in two stages (recipes/ppo_handler.py says why): ``<recipe>_s<seed>_warmup``, the recipe with the
 handler's reward terms at 0 for ``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the recipe (its
-handler-aware reward) from the warm-up's final weights (``init_from``); ``--warmup-frames 0``: one stage.
-Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint is resumed, one without is
-started again; evaluations already written are read back (``<run>/eval/handler_benchmark.json``, and
-``<out>/baseline.json``). Each run's final policy (``last.pt``) plays ``--episodes`` greedy episodes of its own
-maze (built-in ``dynamic``) from the fixed start with the handler (``guidedog eval``'s function). The baseline
-rows evaluate each ``--baseline`` run (default ``runs/ppo_dynamic_s0``, trained by ``recipes/ppo_dynamic.py``
-without a handler) the same way, with the handler (``guidedog eval RUN handler=on``: its observation unchanged)
-and without. Prints, per row: success, collision-free success, team success, handler collisions and near misses
-per episode, the handler's minimum clearance, heading change per metre and peak tension, each the mean over
-seeds with a percentile-bootstrap 95% CI (``guidedog.analysis.statistics.iqm_ci``: for up to 3 seeds the IQM is
-the mean); writes the table to ``<out>/handler.md``.
+handler-aware reward) from the warm-up's final weights (``init_from``), ``--finetune-set`` on top; ``--warmup-frames
+0``: one stage. Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint is resumed, one
+without is started again; evaluations already written are read back (``<run>/eval/handler_benchmark.json``, and
+``<out>/baseline.json``). Each run's final policy (``last.pt``) plays ``--episodes`` greedy episodes of its own maze
+(built-in ``dynamic``) from the fixed start with the handler (``guidedog eval``'s function). The baseline rows
+evaluate each ``--baseline`` run (default ``runs/ppo_dynamic_s0``, trained by ``recipes/ppo_dynamic.py`` without a
+handler) the same way, with the handler (``guidedog eval RUN handler=on``: its observation unchanged) and without.
+Prints, per row: success, collision-free success, team success, handler collisions and near misses per episode, the
+handler's minimum clearance, heading change per metre and peak tension, each the mean over seeds with a
+percentile-bootstrap 95% CI (``guidedog.analysis.statistics.iqm_ci``: for up to 3 seeds the IQM is the mean); writes
+the table to ``<out>/handler.md``.
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline", nargs="*", default=["runs/ppo_dynamic_s0"],
                         help="runs trained without a handler, evaluated with one (none: no baseline rows)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every run")
+    parser.add_argument("--finetune-set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="overrides for the second stage only (after --set), e.g. end_on=[handler_collision]")
     parser.add_argument("--warmup-frames", type=int, default=300_000,
                         help="macro-steps of the first stage, without the handler's reward terms (0: none)")
     args = parser.parse_args(argv)
@@ -92,7 +95,7 @@ def main(argv=None) -> int:
             off = ["handler_collision_reward=0", "handler_clearance_reward=0", "handler_tension_reward=0"]
             train_recipe(args.recipe, warmup, seed, [*args.set, *off, f"total_frames={args.warmup_frames}"])
             start = [f"init_from={warmup}"]
-        train_recipe(args.recipe, run_dir, seed, [*args.set, *start])
+        train_recipe(args.recipe, run_dir, seed, [*args.set, *args.finetune_set, *start])
         result = cached(run_dir / "eval" / "handler_benchmark.json", f"last_{args.episodes}",
                         lambda run_dir=run_dir: evaluate_run(run_dir, "last", args.episodes))
         rows.setdefault(f"{name} (handler on, handler-aware reward)", []).append(result)

@@ -159,7 +159,8 @@ def test_the_benchmark_trains_evaluates_and_tables_at_tiny_size(plain_run, tmp_p
     out = tmp_path / "bench"
     tiny = [k for k in TINY if not k.startswith("curriculum")]
     args = ["--seeds", "1", "--episodes", "2", "--out", str(out), "--baseline", str(plain_run), "--warmup-frames",
-            "128", "--recipe", str(ROOT / "recipes" / "ppo_handler.py"), "--set", *tiny]
+            "128", "--recipe", str(ROOT / "recipes" / "ppo_handler.py"), "--set", *tiny,
+            "--finetune-set", "end_on=[handler_collision]"]
     monkeypatch.setenv("PYTHONPATH", str(ROOT))  # the recipe's process imports this checkout
     bench = runpy.run_path(str(ROOT / "benchmarks" / "handler.py"))
     assert bench["main"](args) == 0
@@ -169,8 +170,9 @@ def test_the_benchmark_trains_evaluates_and_tables_at_tiny_size(plain_run, tmp_p
     assert cached["last_2"]["episodes"] == 2 and "team_success_rate" in cached["last_2"]
     assert len(json.loads((out / "baseline.json").read_text())) == 2  # with and without the handler
     warmup = json.loads((out / "ppo_handler_s0_warmup" / "config.json").read_text())
-    assert warmup["handler_collision_reward"] == 0 and warmup["total_frames"] == 128
-    assert json.loads((out / "ppo_handler_s0" / "config.json").read_text())["init_from"].endswith("_warmup")
+    assert warmup["handler_collision_reward"] == 0 and warmup["total_frames"] == 128 and warmup["end_on"] == []
+    second = json.loads((out / "ppo_handler_s0" / "config.json").read_text())
+    assert second["init_from"].endswith("_warmup") and second["end_on"] == ["handler_collision"]
     stamp = (out / "baseline.json").stat().st_mtime_ns
     assert bench["main"](args) == 0  # resumable: the finished run and its evaluations are read back
     assert (out / "baseline.json").stat().st_mtime_ns == stamp
