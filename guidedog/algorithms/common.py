@@ -69,7 +69,7 @@ class NavigationConfig(RunConfig):
                                minimum=1)
     body: str = option("quadruped", "the walker: quadruped (the physics robot; what results count on) | fast (a box "
                                     "moved per macro as the quadruped's macros move it, ~50x the experience per "
-                                    "second; evaluate on the quadruped with guidedog eval RUN body=quadruped)",
+                                    "second; evaluations walk eval_body, the quadruped by default)",
                        choices=BODIES)
     eval_body: str = option("quadruped", "the walker of every evaluation (periodic, final, media, guidedog eval): "
                                          "quadruped (what results count on, whatever body trained) | fast | same "

@@ -21,7 +21,7 @@ class PPOConfig(NavigationConfig):
     """Defaults measured on both mazes (docs/results.md). Training walks the fast body and every evaluation the
     quadruped: 600k fast-body frames take 3-5 minutes, a third of the quadruped's 300k, and its policies transfer
     (docs/mazes.md, the fast body). A training episode ends at its first collision (``end_on``): with only the
-    progress reward's -1, `dynamic` ended at 79% collision-free; ending there, at 84-93% on every seed.
+    progress reward's -1, `dynamic` ended at 79% collision-free; ending there, at 82-93% on every seed.
     Curriculum starts lie on any free cell, not only on the A* route: a policy that also reads the goal vector
     learns "head for the goal" and, started only on the route, never learns the side regions of `simple` that lie
     towards the goal through a wall (seed 1 looped there)."""
