@@ -7,17 +7,18 @@ and the baseline: a policy trained without a handler, evaluated with one.
 
 Each seed trains in two stages (recipes/ppo_handler.py says why): ``<recipe>_s<seed>_warmup``, the recipe with the
 handler's reward terms at 0 for ``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the recipe (its
-handler-aware reward) from the warm-up's final weights (``init_from``), ``--finetune-set`` on top; ``--warmup-frames
-0``: one stage. Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint is resumed, one
-without is started again; evaluations already written are read back (``<run>/eval/handler_benchmark.json``, and
-``<out>/baseline.json``). Each run's final policy (``last.pt``) plays ``--episodes`` greedy episodes of its own maze
-(built-in ``dynamic``) from the fixed start with the handler (``guidedog eval``'s function). The baseline rows
-evaluate each ``--baseline`` run (default ``runs/ppo_dynamic_s0``, trained by ``recipes/ppo_dynamic.py`` without a
-handler) the same way, with the handler (``guidedog eval RUN handler=on``: its observation unchanged) and without.
-Prints, per row: success, collision-free success, team success, handler collisions and near misses per episode, the
-handler's minimum clearance, heading change per metre and peak tension, each the mean over seeds with a
-percentile-bootstrap 95% CI (``guidedog.analysis.statistics.iqm_ci``: for up to 3 seeds the IQM is the mean); writes
-the table to ``<out>/handler.md``.
+handler-aware reward) from the warm-up's final weights (``init_from``), ``--finetune-set`` on top;
+``--warmup-frames 0``: one stage. Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint
+is resumed, one without is started again; evaluations already written are read back
+(``<run>/eval/handler_benchmark.json``, and ``<out>/baseline.json``). Each run's final policy (``last.pt``) plays
+``--episodes`` greedy episodes of its own maze (built-in ``dynamic``) from the fixed start with the handler
+(``guidedog eval``'s function). The baseline rows evaluate each ``--baseline`` run (default ``runs/ppo_dynamic_s0``,
+trained by ``recipes/ppo_dynamic.py`` without a handler) the same way, with the handler
+(``guidedog eval RUN handler=on``: its observation unchanged) and without. Prints, per row: success, collision-free
+success, team success, handler collisions and near misses per episode, the handler's minimum clearance, heading
+change per metre and peak tension, each the mean over seeds with a percentile-bootstrap 95% CI
+(``guidedog.analysis.statistics.iqm_ci``: for up to 3 seeds the IQM is the mean); writes the table to
+``<out>/handler.md``.
 """
 
 from __future__ import annotations

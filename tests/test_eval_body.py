@@ -1,8 +1,15 @@
 """Evaluations walk ``eval_body`` (the quadruped by default) whatever body trained: what results count on."""
 
+import json
+
+import pytest
+
 from guidedog.algorithms.dqn import DQNConfig
 from guidedog.algorithms.ppo import PPOConfig
+from guidedog.config import ConfigError
+from guidedog.training import train
 from guidedog.training.envs import evaluation_body, world_options
+from guidedog.training.evaluation import evaluate_run
 
 
 def test_training_walks_body_evaluations_walk_eval_body():
@@ -20,11 +27,6 @@ def test_same_keeps_the_training_body():
 
 
 def test_a_fast_body_run_is_evaluated_on_the_quadruped(tmp_path):
-    import json
-
-    from guidedog.training import train
-    from guidedog.training.evaluation import evaluate_run
-
     run = tmp_path / "run"
     train("ppo", total_frames=64, run_dir=str(run), layout="simple", num_envs=4, time_limit=8, eval_every=0,
           eval_episodes=1, progress=False, media=False, frames_per_batch=64, minibatch_size=32)
@@ -36,10 +38,6 @@ def test_a_fast_body_run_is_evaluated_on_the_quadruped(tmp_path):
 
 
 def test_a_redefaulted_key_keeps_its_checks():
-    import pytest
-
-    from guidedog.config import ConfigError
-
     assert PPOConfig().end_on == ("collision",) and DQNConfig().end_on == ()
     with pytest.raises(ConfigError, match="did you mean collision"):
         PPOConfig(end_on=("colision",))
