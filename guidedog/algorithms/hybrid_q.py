@@ -61,6 +61,9 @@ class HybridQConfig(QConfig):
         if self.average_frames:  # the average would have to cover the residual's weights too
             raise ConfigError("config key 'average_frames': hybrid_q's greedy policy reads the table and the residual; "
                               "only tabular q averages its table")
+        if self.n_steps != 1:
+            raise ConfigError("config key 'n_steps': hybrid_q's loss bootstraps one step ahead; only tabular q takes "
+                              "n-step targets")
 
 
 PLACE_FEATURES = ("gps", "heading", "goal_vector")  # what the grid state already encodes

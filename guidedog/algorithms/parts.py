@@ -17,7 +17,9 @@ class OffPolicyParts:
     Q-learning); otherwise transitions go to a replay buffer sampled ``updates_per_batch`` times per batch
     (after one update on the fresh batch itself when ``online_update``: tabular Q with replay, Dyna-style).
     ``schedules(frames)`` sets time-dependent values (epsilon, learning rate, alpha) and returns them for the
-    records; ``exploration.step(n)`` is called with the frames of each batch when present.
+    records; ``exploration.step(n)`` is called with the frames of each batch when present. ``n_step`` (a
+    :class:`~guidedog.collectors.n_step.NStepTransitions`) turns each batch into the n-step transitions it
+    completes before the online update and the replay buffer see them.
     """
 
     policy: nn.Module
@@ -37,6 +39,7 @@ class OffPolicyParts:
     grad_clip: float | None = 10.0
     schedules: Callable[[int], dict] | None = None
     extra_state: dict = field(default_factory=dict)
+    n_step: object | None = None
 
 
 @dataclass

@@ -11,6 +11,7 @@ from torchrl.modules import EGreedyModule, QValueModule
 from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_transforms, linear
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
+from guidedog.collectors.n_step import NStepTransitions
 from guidedog.config import option
 from guidedog.envs.transforms import GridDiscretisation
 from guidedog.modules import QTable, QTableAverage
@@ -57,6 +58,8 @@ class QConfig(NavigationConfig):
                                        "else replay capacity: the same update also on replayed transitions")
     batch_size: int = option(1024, "replayed transitions per update (replay_size > 0)")
     updates_per_batch: int = option(4, "replayed updates per collected batch (replay_size > 0)")
+    n_steps: int = option(1, "steps of collected reward each TD target sums before it bootstraps (1: eq. 1's "
+                             "one-step target; n: the n-step return, online and replayed alike)", minimum=1)
 
     def __post_init__(self):
         super().__post_init__()
@@ -98,6 +101,7 @@ def build(cfg: QConfig, env) -> OffPolicyParts:
                             annealing_num_steps=max(cfg.eps_frames, 1))
     loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps,
                         average_rate=average_rate(cfg))
+    n_step = NStepTransitions(cfg.n_steps, cfg.gamma) if cfg.n_steps > 1 else None
 
     def schedules(frames: int) -> dict:
         loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)
@@ -107,7 +111,8 @@ def build(cfg: QConfig, env) -> OffPolicyParts:
         policy=TensorDictSequential(acting, explore), greedy=greedy, loss=loss,
         modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
         replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
-        online_update=True, replay_keys=list(loss.in_keys), schedules=schedules,
+        online_update=True, replay_keys=list(loss.in_keys) + (["gamma"] if n_step else []), schedules=schedules,
+        n_step=n_step,
     )
 
 

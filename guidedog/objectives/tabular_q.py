@@ -56,8 +56,9 @@ class TabularQLoss(LossModule):
     an ``env.rollout`` or a replay sample) with ``state``, ``action``, ``("next", "reward")``, ``("next", "state")``
     and ``("next", "terminated")`` (``("next", "done")`` if there is no ``terminated``). The update happens inside
     ``forward``: no gradient, no optimizer, no target network. Only ``terminated`` cuts the bootstrap, so a time-out
-    (truncated) transition still bootstraps from ``max Q(s')``. The returned ``"loss_td"`` (mean squared TD error
-    *before* the update) is detached, for logging only: do not call ``backward`` on it.
+    (truncated) transition still bootstraps from ``max Q(s')``. A batch with a ``"gamma"`` entry (n-step
+    transitions) bootstraps with each transition's own discount instead of ``gamma``. The returned ``"loss_td"``
+    (mean squared TD error *before* the update) is detached, for logging only: do not call ``backward`` on it.
 
     The whole batch is one Jacobi-style step: every TD error is computed from the table as it was before the call.
     A pair ``(s, a)`` seen ``k`` times in the batch moves by (``duplicates=``):
@@ -83,13 +84,15 @@ class TabularQLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
         """Configurable input keys (``loss.set_keys(state=...)``); ``reward``, ``done`` and ``terminated`` are read
-        under ``"next"``."""
+        under ``"next"``; ``discount``, when the batch has it, is each transition's own bootstrap discount (an
+        n-step transition's ``gamma ** n``, as :class:`~guidedog.collectors.n_step.NStepTransitions` writes it)."""
 
         state: NestedKey = "state"
         action: NestedKey = "action"
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
+        discount: NestedKey = "gamma"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -151,8 +154,10 @@ class TabularQLoss(LossModule):
         stop_key = k.terminated if k.terminated in next_td.keys(True) else k.done
         terminated = self._flat(tensordict, ("next", stop_key)).to(table.dtype)
 
+        discount = (self._flat(tensordict, k.discount).to(table.dtype) if k.discount in tensordict.keys(True)
+                    else self.gamma)
         bootstrap = table[next_state].max(-1).values
-        target = reward + self.gamma * (1.0 - terminated) * bootstrap
+        target = reward + discount * (1.0 - terminated) * bootstrap
         delta = target - table[state, action]
 
         table_step(table, state, action, delta, self.alpha, self.duplicates,

@@ -156,6 +156,10 @@ class OffPolicyUpdater:
     def update(self, batch, frames: int) -> dict:
         parts = self.parts
         metrics: dict = {}
+        if parts.n_step is not None:
+            batch = parts.n_step(batch)
+            if batch is None:  # the first n_steps batches only fill the window
+                return metrics
         flat = batch.reshape(-1)
         if self.replay is None or parts.online_update:
             metrics = self._gradient_step(flat)
@@ -167,8 +171,11 @@ class OffPolicyUpdater:
         return metrics
 
     def state_dict(self, replay: bool = True) -> dict:
-        """The target updater's step counter and (``replay``) the replay buffer's storage, sampler and writer."""
+        """The target updater's step counter, the n-step window and (``replay``) the replay buffer's storage,
+        sampler and writer."""
         state = {"target_counter": getattr(self.parts.target_updater, "counter", None), "skipped": self.skipped}
+        if self.parts.n_step is not None:
+            state["n_step"] = self.parts.n_step.state_dict()
         if replay and self.replay is not None:
             state["replay"] = self.replay.state_dict()
         return state
@@ -177,6 +184,8 @@ class OffPolicyUpdater:
         self.skipped = int(state.get("skipped", 0))
         if state.get("target_counter") is not None:
             self.parts.target_updater.counter = state["target_counter"]
+        if "n_step" in state and self.parts.n_step is not None:
+            self.parts.n_step.load_state_dict(state["n_step"])
         if "replay" in state and self.replay is not None:
             self.replay.load_state_dict(state["replay"])
 
