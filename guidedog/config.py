@@ -23,12 +23,19 @@ class ConfigError(ValueError):
     """A bad config key or value; the message names it and what was expected."""
 
 
+_DEFAULT = object()
+
+
 def option(default, help: str = "", *, choices: tuple | None = None, minimum: float | None = None,  # noqa: A002
-           maximum: float | None = None, **kwargs):
+           maximum: float | None = None, legacy=_DEFAULT, **kwargs):
     """A dataclass field with a help text shown by ``--help``; ``choices``, ``minimum`` and ``maximum`` (of a
     value, or of every item in a list) are checked whenever a config is made, so a bad value is a
-    :class:`ConfigError` naming the key, before anything runs."""
+    :class:`ConfigError` naming the key, before anything runs. ``legacy`` is the value that reproduces what runs
+    saved before the key existed did, when that is not ``default``: :func:`load_config` gives it to a saved
+    config that lacks the key, so an old run resumes and evaluates as it trained."""
     metadata = {"help": help, "choices": choices, "minimum": minimum, "maximum": maximum}
+    if legacy is not _DEFAULT:
+        metadata["legacy"] = legacy
     if isinstance(default, list | dict | set):
         return field(default_factory=lambda: type(default)(default), metadata=metadata, **kwargs)
     return field(default=default, metadata=metadata, **kwargs)
@@ -39,7 +46,7 @@ def redefault(base: type, name: str, default, help: str | None = None):  # noqa:
     subclass's measured default without restating the key."""
     meta = next(f for f in dataclasses.fields(base) if f.name == name).metadata
     return option(default, meta["help"] if help is None else help, choices=meta["choices"],
-                  minimum=meta["minimum"], maximum=meta["maximum"])
+                  minimum=meta["minimum"], maximum=meta["maximum"], legacy=meta.get("legacy", _DEFAULT))
 
 
 class Validated:
@@ -237,6 +244,15 @@ def parse_cli(config, argv: list[str]):
         raise SystemExit(f"error: {e}") from None
 
 
+def cli_value(value) -> str:
+    """``value`` as a command-line ``key=value`` gives it: ``[a,b]`` for a tuple, ``true`` / ``false``."""
+    if isinstance(value, tuple | list):
+        return "[" + ",".join(cli_value(v) for v in value) + "]"
+    if isinstance(value, bool):
+        return str(value).lower()
+    return str(value)
+
+
 def to_dict(config) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
 
@@ -251,7 +267,9 @@ def save_config(config, path: str | Path) -> None:
 
 
 def load_config(cls, path: str | Path):
-    """Load a saved config into ``cls``; unknown keys (a config from another algorithm) are an error."""
+    """Load a saved config into ``cls``; unknown keys (a config from another algorithm) are an error. A key the
+    file lacks (it was saved before the key existed) takes the key's ``legacy`` value where :func:`option`
+    declares one (what those runs did), else its default."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -265,4 +283,7 @@ def load_config(cls, path: str | Path):
     for k, v in data.items():
         origin = typing.get_origin(_strip_optional(hints[k])[0])
         values[k] = tuple(v) if origin is tuple and isinstance(v, list) else v
+    for k, f in fields.items():
+        if k not in data and "legacy" in f.metadata:
+            values[k] = f.metadata["legacy"]
     return cls(**values)

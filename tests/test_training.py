@@ -336,3 +336,24 @@ def test_world_options_of_the_config_reach_the_training_and_evaluation_envs(tmp_
     assert seen == {"train": "sidestep", "eval": "sidestep"}
     with pytest.raises(ConfigError, match="expected one of stop | sidestep"):
         train("q", pedestrian_avoidance="dodge")
+
+
+def test_a_config_saved_before_a_key_existed_loads_as_that_run_trained(tmp_path):
+    """Keys newer than a run take their ``legacy`` value (what the run did), not today's default: PPO's end_on
+    default is [collision] and eval_body's quadruped, but a run saved before either existed trained with no end_on
+    and evaluated on its own body. A newer key without a legacy value (n_steps) takes its default."""
+    from guidedog.config import config_json, load_config
+
+    ppo = get_algorithm("ppo").config_cls
+    saved = json.loads(config_json(ppo(layout="simple", body="fast")))
+    del saved["end_on"], saved["eval_body"], saved["seed"]
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(saved))
+    old = load_config(ppo, path)
+    assert old.end_on == () and old.eval_body == "same" and old.body == "fast" and old.seed == ppo().seed
+    assert ppo().end_on == ("collision",) and ppo().eval_body == "quadruped"  # what a new run gets
+    q = get_algorithm("q").config_cls
+    saved = json.loads(config_json(q()))
+    del saved["n_steps"]
+    path.write_text(json.dumps(saved))
+    assert load_config(q, path).n_steps == 1

@@ -73,7 +73,8 @@ class NavigationConfig(RunConfig):
                        choices=BODIES)
     eval_body: str = option("quadruped", "the walker of every evaluation (periodic, final, media, guidedog eval): "
                                          "quadruped (what results count on, whatever body trained) | fast | same "
-                                         "(the training body)", choices=(*BODIES, "same"))
+                                         "(the training body)", choices=(*BODIES, "same"),
+                            legacy="same")  # runs saved before it evaluated on their training body
     handler: bool = option(False, "the person at the other end of the harness walks behind the dog (docs/handler.md): "
                                   "its observation keys, events, team success; on | off")
     handler_radius: float = option(_HANDLER.handler_radius, "handler: its body's radius (m)")
@@ -101,7 +102,7 @@ class NavigationConfig(RunConfig):
     end_on: tuple[str, ...] = option((), "training episodes also end (terminated, as a failure) at the first macro "
                                          "with any of these events: collision | handler_collision (handler on) | "
                                          "near_miss (handler on); evaluations play whole episodes. Empty: off",
-                                     choices=END_ON_EVENTS)
+                                     choices=END_ON_EVENTS, legacy=())  # PPO's default differs; runs before: off
 
     def __post_init__(self):
         super().__post_init__()
