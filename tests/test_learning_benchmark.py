@@ -48,3 +48,16 @@ def test_the_benchmark_trains_evaluates_the_final_policy_and_resumes(bench, tmp_
     assert (out / "q_simple_s0" / "eval" / "simple_last_s20000.json").stat().st_mtime_ns == stamp
     bench["main"]([a for a in args if not a.startswith("episodes=")] + ["episodes=3", "train=false"])  # evaluated
     assert json.loads((out / "q_simple_s0" / "eval" / "simple_last_s20000.json").read_text())["episodes"] == 3
+
+
+def test_an_evaluation_on_the_fast_body_is_read_back_too(bench, tmp_path):
+    from guidedog.training import train
+
+    run = tmp_path / "run"
+    train("q", layout="simple", body="fast", eval_body="same", total_frames=32, num_envs=2, time_limit=8,
+          eval_every=0, eval_episodes=1, progress=False, media=False, run_dir=str(run))
+    first = bench["evaluation"](run, "last", 2)
+    path = run / "eval" / "simple_fast_last_s20000.json"
+    stamp = path.stat().st_mtime_ns
+    again = bench["evaluation"](run, "last", 2)
+    assert path.stat().st_mtime_ns == stamp and again["body"] == first["body"] == "fast"

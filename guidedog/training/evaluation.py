@@ -115,6 +115,17 @@ class LoadedRun:
     seed: int
 
 
+def evaluated_config(run_dir: str | Path, body: str | None = None):
+    """A run's algorithm and saved config as its evaluations use it: ``body`` (default the run's ``eval_body``)
+    as the walker, ``eval_body="same"``, so ``world_options`` and the file tag agree on what walks."""
+    folder = RunFolder(run_dir)
+    if not folder.config_path.is_file():
+        raise RunFolderError(f"{str(run_dir)!r} is not a run folder (no config.json)")
+    algorithm = get_algorithm(json.loads(folder.config_path.read_text()).get("algorithm", ""))
+    cfg = folder.read_config(algorithm.config_cls)
+    return algorithm, dataclasses.replace(cfg, body=body or evaluation_body(cfg), eval_body="same")
+
+
 def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
              num_envs: int = 1, body: str | None = None, handler: bool | None = None) -> LoadedRun:
     """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
@@ -124,14 +135,10 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
     the handler (the run's own handler keys) in the world of a policy trained without one, its observation
     unchanged: how much the handler changes the task; ``False`` for a run trained with one is an error (its
     policy observes it)."""
-    folder = RunFolder(run_dir)
-    if not folder.config_path.is_file():
-        raise RunFolderError(f"{str(run_dir)!r} is not a run folder (no config.json)")
     if checkpoint not in ("last", "best"):
         raise ValueError(f"checkpoint must be 'last' or 'best', got {checkpoint!r}")
-    algorithm = get_algorithm(json.loads(folder.config_path.read_text()).get("algorithm", ""))
-    cfg = folder.read_config(algorithm.config_cls)
-    cfg = dataclasses.replace(cfg, body=body or evaluation_body(cfg), eval_body="same")  # cfg.body: what walks
+    algorithm, cfg = evaluated_config(run_dir, body)
+    folder = RunFolder(run_dir)
     if handler and not getattr(cfg, "handler", False):
         cfg = cfg.with_handler()
     elif handler is False and getattr(cfg, "handler", False):
