@@ -287,3 +287,11 @@ def load_config(cls, path: str | Path):
         if k not in data and "legacy" in f.metadata:
             values[k] = f.metadata["legacy"]
     return cls(**values)
+
+
+def unrecorded_values(cls) -> dict:
+    """What each key of ``cls`` loads as from a saved config that lacks it (:func:`load_config`): its ``legacy``
+    value where declared, else its default."""
+    default = to_dict(cls())
+    return {k: list(f.metadata["legacy"]) if isinstance(f.metadata.get("legacy"), tuple) else
+            f.metadata.get("legacy", default[k]) for k, f in _fields(cls).items()}

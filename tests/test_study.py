@@ -394,3 +394,7 @@ def test_a_finished_run_lacking_a_key_added_since_is_kept_only_at_that_keys_defa
         check_finished(runs_with(lambda c: c.pop("pedestrian_avoidance"), ["pedestrian_avoidance=sidestep"]))
     with pytest.raises(StudyError, match="gamma: 0.5 -> 0.99"):
         check_finished(runs_with(lambda c: c.update(gamma=0.5)))
+    # a key whose default changed what runs do: a run saved before it did its legacy value, not today's default
+    check_finished(runs_with(lambda c: c.pop("eval_body"), ["eval_body=same"]))
+    with pytest.raises(StudyError, match="eval_body: None -> 'quadruped'"):
+        check_finished(runs_with(lambda c: c.pop("eval_body")))

@@ -31,7 +31,7 @@ from guidedog.analysis.figures import make_figures
 from guidedog.analysis.processes import _child, execute, prepare, record_failure
 from guidedog.analysis.report import write_report
 from guidedog.analysis.statistics import analyse
-from guidedog.config import ConfigError, Validated, apply_overrides, option, to_dict
+from guidedog.config import ConfigError, Validated, apply_overrides, option, to_dict, unrecorded_values
 from guidedog.logging import to_jsonable
 
 IGNORED_KEYS = ("run_dir", "progress", "resume")  # config keys that do not change what a run computes
@@ -140,8 +140,9 @@ def plan(cfg: StudyConfig) -> list[dict]:
 
 def _config_differences(expected: dict, saved: dict, defaults: dict | None = None) -> list[str]:
     """``key: saved -> expected`` for every key that differs. A key the saved config lacks is no difference when
-    the study asks for its default (``defaults``): a key added to the library since that run trained, whose
-    default keeps what the run computed, must not orphan every finished run."""
+    the study asks for what that run did (``defaults``: the key's legacy value or default, what loading the run
+    gives it): a key added to the library since that run trained must not orphan every finished run, nor pass
+    one that trained otherwise (PPO's ``end_on`` default is a collision; a run saved before the key had none)."""
     defaults = defaults or {}
     keys = sorted((set(expected) | set(saved)) - set(IGNORED_KEYS))
     return [f"{k}: {saved.get(k)!r} -> {expected.get(k)!r}" for k in keys if expected.get(k) != saved.get(k)
@@ -157,7 +158,7 @@ def check_finished(runs: list[dict]) -> None:
             saved = json.loads((run["dir"] / "config.json").read_text())
         except (OSError, ValueError):
             continue
-        defaults = json.loads(json.dumps(to_dict(get_algorithm(run["algorithm"]).default_config())))
+        defaults = json.loads(json.dumps(unrecorded_values(get_algorithm(run["algorithm"]).config_cls)))
         diff = _config_differences(json.loads(json.dumps(run["config"])), saved, defaults)
         if diff:
             raise StudyError(f"finished run {run['dir']} was trained with another config ({'; '.join(diff)}); "
