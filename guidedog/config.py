@@ -244,15 +244,6 @@ def parse_cli(config, argv: list[str]):
         raise SystemExit(f"error: {e}") from None
 
 
-def cli_value(value) -> str:
-    """``value`` as a command-line ``key=value`` gives it: ``[a,b]`` for a tuple, ``true`` / ``false``."""
-    if isinstance(value, tuple | list):
-        return "[" + ",".join(cli_value(v) for v in value) + "]"
-    if isinstance(value, bool):
-        return str(value).lower()
-    return str(value)
-
-
 def to_dict(config) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
 
