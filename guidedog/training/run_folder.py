@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import fcntl
-import json
 import os
 from pathlib import Path
 
@@ -58,10 +57,6 @@ class RunFolder:
             raise RunFolderError(f"resume={path}: no run there (no config.json)")
         folder.lock()
         return folder
-
-    def recorded_keys(self) -> set[str]:
-        """The config keys ``config.json`` holds (a run started by an older guidedog lacks the newer ones)."""
-        return set(json.loads(self.config_path.read_text()))
 
     def read_config(self, config_cls):
         try:
