@@ -59,17 +59,14 @@ def evaluation(run_dir: Path, checkpoint: str, episodes: int) -> dict:
     """``guidedog eval RUN checkpoint=CHECKPOINT episodes=EPISODES`` (seed + 20000, streams training never used),
     reusing its JSON when it evaluated this checkpoint's frames over as many episodes."""
     from guidedog.envs import resolve_layout
-    from guidedog.training.envs import EVAL_SEED_OFFSET
-    from guidedog.training.evaluation import evaluate_run, evaluated_config
+    from guidedog.training.evaluation import default_seed, evaluate_run, evaluated_config, evaluation_json
 
     frames = json.loads((run_dir / "summary.json").read_text())["frames"]
     _, cfg = evaluated_config(run_dir)  # the walker (eval_body) and the world the evaluation would use
-    world = (resolve_layout(cfg.layout).name, cfg.body, bool(getattr(cfg, "handler", False)),
-             cfg.seed + 2 * EVAL_SEED_OFFSET)
-    for path in (run_dir / "eval").glob(f"*_{checkpoint}_s*.json"):
+    path = evaluation_json(run_dir, cfg, resolve_layout(cfg.layout).name, checkpoint, default_seed(cfg))
+    if path.is_file():
         done = json.loads(path.read_text())
-        same = (done.get("layout"), done.get("body", "quadruped"), bool(done.get("handler")), done.get("seed")) == world
-        if same and done.get("episodes") == episodes and (checkpoint != "last" or done.get("frames") == frames):
+        if done.get("episodes") == episodes and (checkpoint != "last" or done.get("frames") == frames):
             return {k: float("nan") if v is None else v for k, v in done.items()}  # JSON writes NaN as null
     import torch
 

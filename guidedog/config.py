@@ -274,15 +274,15 @@ def load_config(cls, path: str | Path):
     for k, v in data.items():
         origin = typing.get_origin(_strip_optional(hints[k])[0])
         values[k] = tuple(v) if origin is tuple and isinstance(v, list) else v
-    for k, f in fields.items():
-        if k not in data and "legacy" in f.metadata:
-            values[k] = f.metadata["legacy"]
-    return cls(**values)
+    return cls(**{**_legacy_values(cls), **values})
+
+
+def _legacy_values(cls) -> dict:
+    """The keys of ``cls`` that declare a ``legacy`` value (:func:`option`), with it."""
+    return {k: f.metadata["legacy"] for k, f in _fields(cls).items() if "legacy" in f.metadata}
 
 
 def unrecorded_values(cls) -> dict:
     """What each key of ``cls`` loads as from a saved config that lacks it (:func:`load_config`): its ``legacy``
     value where declared, else its default."""
-    default = to_dict(cls())
-    return {k: list(f.metadata["legacy"]) if isinstance(f.metadata.get("legacy"), tuple) else
-            f.metadata.get("legacy", default[k]) for k, f in _fields(cls).items()}
+    return to_dict(dataclasses.replace(cls(), **_legacy_values(cls)))

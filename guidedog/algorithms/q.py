@@ -111,8 +111,8 @@ def build(cfg: QConfig, env) -> OffPolicyParts:
         policy=TensorDictSequential(acting, explore), greedy=greedy, loss=loss,
         modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
         replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
-        online_update=True, replay_keys=list(loss.in_keys) + (["gamma"] if n_step else []), schedules=schedules,
-        n_step=n_step,
+        online_update=True, replay_keys=list(loss.in_keys) + ([loss.tensor_keys.discount] if n_step else []),
+        schedules=schedules, n_step=n_step,
     )
 
 

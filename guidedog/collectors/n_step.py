@@ -27,11 +27,7 @@ class NStepTransitions:
     """
 
     def __init__(self, n_steps: int, gamma: float):
-        if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
-            raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
-        self.n_steps = n_steps
-        self.gamma = gamma
-        self.transform = MultiStepTransform(n_steps, gamma)
+        self.transform = MultiStepTransform(n_steps, gamma)  # it checks n_steps (a positive int)
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase | None:
         batch = batch.clone(False)

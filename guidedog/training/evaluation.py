@@ -145,7 +145,7 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
         raise ValueError(f"{str(run_dir)!r} was trained with the handler and its policy observes it: evaluate it "
                          "with the handler (leave out handler=off)")
     world = resolve_layout(layout or cfg.layout)
-    seed = cfg.seed + 2 * EVAL_SEED_OFFSET if seed is None else int(seed)
+    seed = default_seed(cfg) if seed is None else int(seed)
     env = build_env(cfg, algorithm, world, num_envs, seed, curriculum=False)
     try:
         parts = algorithm.build(cfg, env)
@@ -173,8 +173,7 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
     result = {"run_dir": str(run_dir), "algorithm": run.cfg.algorithm, "trained_on": run.cfg.layout,
               "layout": run.layout.name, "body": run.cfg.body, "handler": getattr(run.cfg, "handler", False),
               "checkpoint": checkpoint, "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
-    tag = _tag(run.cfg)
-    out = Path(run_dir) / "eval" / f"{run.layout.name}{tag}_{checkpoint}_s{run.seed}.json"
+    out = evaluation_json(run_dir, run.cfg, run.layout.name, checkpoint, run.seed)
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
     result["json"] = str(out)
@@ -206,14 +205,22 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
     result = {"run_dir": str(run_dir), "algorithm": cfg.algorithm, "trained_on": cfg.layout, "layout": name,
               "body": cfg.body, "handler": getattr(cfg, "handler", False), "checkpoint": checkpoint, "frames": frames,
               "seed": first_seed, **summarise(results, float("nan")), "mazes": rows}
-    tag = _tag(cfg)
-    out = Path(run_dir) / "eval" / f"{name}{tag}_{checkpoint}_s{first_seed}.json"
+    out = evaluation_json(run_dir, cfg, name, checkpoint, first_seed)
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
     result["json"] = str(out)
     return result
 
 
-def _tag(cfg) -> str:
-    """What an evaluation file's name says of the world beyond the layout: the fast body, the handler."""
-    return ("" if cfg.body == "quadruped" else f"_{cfg.body}") + ("_handler" if getattr(cfg, "handler", False) else "")
+def default_seed(cfg) -> int:
+    """The env seed an evaluation of ``cfg``'s run uses unless told: streams no training or periodic evaluation
+    used."""
+    return cfg.seed + 2 * EVAL_SEED_OFFSET
+
+
+def evaluation_json(run_dir: str | Path, cfg, layout_name: str, checkpoint: str, seed: int) -> Path:
+    """Where an evaluation of ``checkpoint`` on ``layout_name`` with env seed ``seed`` is written:
+    ``<run_dir>/eval/<layout>[_fast][_handler]_<checkpoint>_s<seed>.json``, the tags naming what ``cfg``
+    (as :func:`evaluated_config` gives it) put in the world beyond the layout."""
+    tag = ("" if cfg.body == "quadruped" else f"_{cfg.body}") + ("_handler" if getattr(cfg, "handler", False) else "")
+    return Path(run_dir) / "eval" / f"{layout_name}{tag}_{checkpoint}_s{seed}.json"
