@@ -27,7 +27,7 @@ import torch
 from torchrl.envs import TransformedEnv
 
 import guidedog.envs as ge
-from guidedog.envs import FlatObservation, Macro, make_env
+from guidedog.envs import BASIC_MACROS, FlatObservation, make_env
 
 
 def rss_mb() -> float:
@@ -53,7 +53,7 @@ def bench_raw(sim, seconds: float) -> float:
     sim.reset()
     qpos = sim.batch.bind("qpos")[:, sim.index.robot_qpos]
     for k in range(8):
-        actions = rng.integers(0, len(Macro), size=n)
+        actions = rng.integers(0, BASIC_MACROS, size=n)
         controls[k][:, :, sim.index.robot_ctrl] = sim.body.macro(actions, qpos, actions, np.zeros((n, 3)),
                                                                  np.zeros(n, dtype=bool))[0]
     state = {"k": 0}
@@ -73,7 +73,7 @@ def bench_env(env, seconds: float) -> float:
 
     def step():
         nonlocal td
-        td["action"] = torch.randint(0, len(Macro), (n,), generator=gen)
+        td["action"] = torch.randint(0, BASIC_MACROS, (n,), generator=gen)
         _, td = env.step_and_maybe_reset(td)
 
     calls, elapsed = timed(step, seconds)
@@ -90,7 +90,7 @@ def breakdown(env, seconds: float) -> dict[str, float]:
     gen = torch.Generator().manual_seed(1)
     calls, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        td["action"] = torch.randint(0, len(Macro), (n,), generator=gen)
+        td["action"] = torch.randint(0, BASIC_MACROS, (n,), generator=gen)
         env.step(td)
         calls += 1
     total = time.perf_counter() - t0
@@ -110,7 +110,7 @@ def bench_gym(layout: str, seconds: float) -> float:
     rng = np.random.default_rng(0)
 
     def step():
-        _, _, term, trunc, _ = env.step(int(rng.integers(0, len(Macro))))
+        _, _, term, trunc, _ = env.step(int(rng.integers(0, BASIC_MACROS)))
         if term or trunc:
             env.reset()
 

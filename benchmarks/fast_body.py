@@ -4,6 +4,7 @@ Both bodies run in the same world code (``BatchedSimulator(body=...)``) on an op
 walls, playing the same random macro sequences. Per (previous macro, macro), the macro's forward displacement,
 lateral displacement and yaw change in the frame of its start are averaged.
 
+- ``--arcs``: the world with arcs (6 macros, ``GaitConfig(arcs=True)``): fits and checks the ``_ARC_*`` tables.
 - ``--fit``: prints the quadruped's means and standard deviations as the Python arrays ``_MEAN`` / ``_STD`` of
   ``guidedog/envs/fast_body.py`` (paste them there), and the contact tables ``_CONTACT_MEAN`` / ``_CONTACT_STD``:
   random macros from random free cells of 6 training-stream mazes, the macros that start in contact (the macro
@@ -18,7 +19,7 @@ lateral displacement and yaw change in the frame of its start are averaged.
 
 Prints PASS/FAIL per figure and exits non-zero if any fails.
 
-    .venv/bin/python benchmarks/fast_body.py [--fit] [--sims 256] [--macros 60] [--episodes 16]
+    .venv/bin/python benchmarks/fast_body.py [--fit] [--arcs] [--sims 256] [--macros 60] [--episodes 16]
 """
 
 from __future__ import annotations
@@ -33,11 +34,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # dm_control probes a GL backend on i
 import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
-from guidedog.envs import Layout, Macro  # noqa: E402
+from guidedog.envs import BASIC_MACROS, Layout, Macro  # noqa: E402
 from guidedog.envs.events import egocentric  # noqa: E402
 
 OPEN_SIZE = 60  # cells of 0.5 m: a 30 m square, the robots start at its centre, 15 m from any wall
 RESULTS: list[bool] = []
+WORLD: dict = {}  # world options of every sim here: {"arcs": True} with --arcs
 
 
 def open_floor() -> Layout:
@@ -58,11 +60,15 @@ def move_between(before: dict, after: dict) -> np.ndarray:
     return np.column_stack([shift, np.angle(np.exp(1j * (yaw_of(after) - yaw_of(before))))])
 
 
+def num_macros() -> int:
+    return len(Macro) if WORLD.get("arcs") else BASIC_MACROS
+
+
 def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
     """Play ``actions`` (sims, macros) from the open floor's start; returns (sims, macros, 3) forward, lateral,
     yaw change of each macro in its start frame."""
     sims, macros = actions.shape
-    sim = ge.BatchedSimulator(open_floor(), num_envs=sims, seed=seed, body=body, time_limit=macros + 1)
+    sim = ge.BatchedSimulator(open_floor(), num_envs=sims, seed=seed, body=body, time_limit=macros + 1, **WORLD)
     obs = sim.reset()
     moves = np.zeros((sims, macros, 3))
     for k in range(macros):
@@ -74,18 +80,20 @@ def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
 
 
 def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray:
-    """Random macros (55% forward, 20% each turn, 5% wait) from random free cells of ``mazes_`` (training-stream
+    """Random macros (55% forward, 20% each turn, 5% wait; with arcs 35% forward, 15% each turn, 5% wait, 15%
+    each arc) from random free cells of ``mazes_`` (training-stream
     mazes, never the held-out sets): rows of (previous macro, macro, the macro before collided, forward, lateral,
     yaw) for every macro."""
     rng = np.random.default_rng(0)
     rows = []
     for k, maze in enumerate(mazes_):
         sim = ge.BatchedSimulator(maze, num_envs=sims, seed=k, body=body, time_limit=macros + 1,
-                                  reset=ge.ResetDistribution(mode="band", probability=1.0))
+                                  reset=ge.ResetDistribution(mode="band", probability=1.0), **WORLD)
         obs = sim.reset()
         previous, touching = np.full(sims, int(Macro.WAIT)), np.zeros(sims, dtype=bool)
         for _ in range(macros):
-            actions = rng.choice(len(Macro), size=sims, p=[0.55, 0.2, 0.2, 0.05])
+            actions = rng.choice(num_macros(), size=sims, p=[0.35, 0.15, 0.15, 0.05, 0.15, 0.15] if WORLD.get("arcs")
+                                 else [0.55, 0.2, 0.2, 0.05])
             before, obs = obs, sim.step(actions)
             rows.append(np.column_stack([previous, actions, touching, move_between(before, obs)]))
             previous, touching = actions, obs["collision"][:, 0].copy()
@@ -94,10 +102,11 @@ def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray
 
 def contact_stats(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean, std and count per (previous, macro) of the macros that start in contact (the macro before collided)."""
-    mean, std, count = np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.zeros((4, 4), dtype=int)
+    m = num_macros()
+    mean, std, count = np.zeros((m, m, 3)), np.zeros((m, m, 3)), np.zeros((m, m), dtype=int)
     touching = rows[rows[:, 2] == 1]
-    for p in range(4):
-        for a in range(4):
+    for p in range(m):
+        for a in range(m):
             sel = touching[(touching[:, 0] == p) & (touching[:, 1] == a), 3:]
             count[p, a] = len(sel)
             if len(sel):
@@ -108,9 +117,10 @@ def contact_stats(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 def pair_stats(actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean, std and count of each (previous, macro) pair; the first macro's previous is WAIT (the settle)."""
     previous = np.concatenate([np.full((len(actions), 1), int(Macro.WAIT)), actions[:, :-1]], axis=1)
-    mean, std, count = np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.zeros((4, 4), dtype=int)
-    for p in range(4):
-        for a in range(4):
+    m = num_macros()
+    mean, std, count = np.zeros((m, m, 3)), np.zeros((m, m, 3)), np.zeros((m, m), dtype=int)
+    for p in range(m):
+        for a in range(m):
             sel = moves[(previous == p) & (actions == a)]
             count[p, a] = len(sel)
             if len(sel):
@@ -126,18 +136,19 @@ def report(name: str, value: float, unit: str, ok: bool | None, target: str = ""
 
 
 def literal(name: str, array: np.ndarray) -> str:
-    """``array`` (4, 4, 3) as Python source, two (previous, macro) cells a line."""
+    """``array`` (M, M, 3) as Python source, two (previous, macro) cells a line."""
     def cells(row):
         return ", ".join("[" + ", ".join(f"{v:.5f}" for v in cell) + "]" for cell in row)
 
-    rows = ",\n".join(f"    [{cells(row[:2])},\n     {cells(row[2:])}]" for row in array)
+    rows = ",\n".join("    [" + ",\n     ".join(cells(row[k:k + 2]) for k in range(0, len(row), 2)) + "]"
+                      for row in array)
     return f"{name} = np.array([\n{rows},\n])"
 
 
 def follower_steps(body: str, layout: str, episodes: int, **options) -> tuple[float, float, float]:
     """The A* route follower from the fixed start, ``episodes`` seeds at once: median steps of the episodes that
     reached the goal, success rate, collisions per episode."""
-    sim = ge.BatchedSimulator(layout, num_envs=episodes, seed=0, body=body, **options)
+    sim = ge.BatchedSimulator(layout, num_envs=episodes, seed=0, body=body, **options, **WORLD)
     follower = ge.RouteFollower(sim.layout)
     obs = sim.reset()
     done = np.zeros(episodes, dtype=bool)
@@ -160,6 +171,7 @@ def follower_steps(body: str, layout: str, episodes: int, **options) -> tuple[fl
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fit", action="store_true", help="print the fitted motion model to paste")
+    parser.add_argument("--arcs", action="store_true", help="the world with arcs: its 6-macro model (_ARC_*)")
     parser.add_argument("--sims", type=int, default=256)
     parser.add_argument("--macros", type=int, default=60)
     parser.add_argument("--episodes", type=int, default=16)
@@ -167,28 +179,33 @@ def main(argv=None) -> int:
     parser.add_argument("--heldout", type=int, default=12, help="also the follower on this many mazes of each "
                         "held-out set (4 seeds each; informative, no target)")
     args = parser.parse_args(argv)
+    WORLD.update({"arcs": True} if args.arcs else {})
+    names = ("_ARC_MEAN", "_ARC_STD", "_ARC_CONTACT_MEAN", "_ARC_CONTACT_STD") if args.arcs else (
+        "_MEAN", "_STD", "_CONTACT_MEAN", "_CONTACT_STD")
 
     rng = np.random.default_rng(0)
-    actions = rng.integers(0, 4, size=(args.sims, args.macros))
+    actions = rng.integers(0, num_macros(), size=(args.sims, args.macros))
     t0 = time.perf_counter()
     quad = macro_moves("quadruped", actions)
     print(f"quadruped: {args.sims} x {args.macros} random macros on an open floor ({time.perf_counter() - t0:.0f} s)")
     q_mean, q_std, count = pair_stats(actions, quad)
     if args.fit:
-        print("# python benchmarks/fast_body.py --fit " + f"--sims {args.sims} --macros {args.macros}")
-        print(literal("_MEAN", q_mean))
-        print(literal("_STD", q_std))
+        print("# python benchmarks/fast_body.py --fit " + "--arcs " * args.arcs
+              + f"--sims {args.sims} --macros {args.macros}")
+        print(literal(names[0], q_mean))
+        print(literal(names[1], q_std))
     if args.fit:
         import guidedog.envs.fast_body as fast_body
         from guidedog.envs import mazes
 
-        fast_body._MEAN[...], fast_body._STD[...] = q_mean, q_std  # this process's fast body: the new fit
+        getattr(fast_body, names[0])[...] = q_mean  # this process's fast body: the new fit
+        getattr(fast_body, names[1])[...] = q_std
     fast = macro_moves("fast", actions)
     f_mean, f_std, _ = pair_stats(actions, fast)
 
     print("\nper (previous, macro): mean forward [m] and yaw [deg], quadruped -> fast (target: within 5%)")
-    for p in Macro:
-        for a in Macro:
+    for p in list(Macro)[:num_macros()]:
+        for a in list(Macro)[:num_macros()]:
             for axis, unit, floor, scale in ((0, "m", 0.01, 1.0), (2, "deg", np.radians(1), 180 / np.pi)):
                 q, f = q_mean[p, a, axis], f_mean[p, a, axis]
                 if abs(q) >= floor:
@@ -210,16 +227,17 @@ def main(argv=None) -> int:
     q_rows = contact_moves("quadruped", train, args.maze_sims, 80)
     q_contact, q_contact_std, _ = contact_stats(q_rows)
     if args.fit:
-        fast_body._CONTACT_MEAN[...], fast_body._CONTACT_STD[...] = q_contact, q_contact_std
+        contact_mean, contact_std = getattr(fast_body, names[2]), getattr(fast_body, names[3])
+        contact_mean[...], contact_std[...] = q_contact, q_contact_std
         realised, _, _ = contact_stats(contact_moves("fast", train, args.maze_sims, 80))
-        fast_body._CONTACT_MEAN[...] = q_contact + (q_contact - realised)
-        print(literal("_CONTACT_MEAN", fast_body._CONTACT_MEAN))
-        print(literal("_CONTACT_STD", q_contact_std))
+        contact_mean[...] = q_contact + (q_contact - realised)
+        print(literal(names[2], contact_mean))
+        print(literal(names[3], q_contact_std))
     f_rows = contact_moves("fast", train, args.maze_sims, 80)
     print("\nrandom macros from random cells of 6 training mazes: share of macros that collide, quadruped -> fast: "
           f"{q_rows[:, 2].mean():.3f} -> {f_rows[:, 2].mean():.3f}")
     print("macros that start in contact, mean forward / lateral [m] / yaw [rad], quadruped -> fast:")
-    for a in Macro:
+    for a in list(Macro)[:num_macros()]:
         q = q_rows[(q_rows[:, 2] == 1) & (q_rows[:, 1] == a), 3:].mean(axis=0)
         f = f_rows[(f_rows[:, 2] == 1) & (f_rows[:, 1] == a), 3:].mean(axis=0)
         print(f"  {a.name:<10s} " + "  ".join(f"{x:+.4f} -> {y:+.4f}" for x, y in zip(q, f)))

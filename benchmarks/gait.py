@@ -4,7 +4,10 @@ Prints each figure against its target with PASS/FAIL and exits non-zero if any f
 the calibration scene (composer base Arena + floor [+ wall]); many sims are stepped together in C with
 ``mujoco.batch.Batch``, one ``rollout`` call per macro (the control table), no Python per physics step.
 
-    .venv/bin/python benchmarks/gait.py [--nthread 2] [--sequences 200] [--macros 100]
+    .venv/bin/python benchmarks/gait.py [--nthread 2] [--sequences 200] [--macros 100] [--arcs]
+
+``--arcs``: the gait with ARC_LEFT / ARC_RIGHT (``GaitConfig(arcs=True)``): their turn and forward distance per
+macro too, and the random sequences draw from all 6 macros.
 """
 
 from __future__ import annotations
@@ -95,7 +98,7 @@ def macro_effects(poses: np.ndarray):
 def steady(cfg, macro, nthread, nsim=32, prefix=5, k=12, warmup=2, seed=0):
     """Repeat one macro after a random prefix (so the start state varies); stats after ``warmup`` macros."""
     rng = np.random.default_rng(seed)
-    acts = np.concatenate([rng.integers(0, len(Macro), (nsim, prefix)), np.full((nsim, k), int(macro))], 1)
+    acts = np.concatenate([rng.integers(0, cfg.num_macros, (nsim, prefix)), np.full((nsim, k), int(macro))], 1)
     runner = BatchRunner(cfg, nsim, nthread)
     poses, min_up, _ = runner.run(acts)
     return macro_effects(poses[:, prefix + warmup :]), min_up
@@ -117,7 +120,7 @@ def toe_diagonal(cfg) -> tuple[float, float]:
         return max(np.linalg.norm(p[0] - p[2]), np.linalg.norm(p[1] - p[3])) + 2 * radius
 
     standing, widest = diag(), 0.0
-    for macro in (Macro.FORWARD, Macro.TURN_LEFT, Macro.TURN_RIGHT) * 3:
+    for macro in [m for m in Macro if m != Macro.WAIT and m < cfg.num_macros] * 3:
         for row in tables[macro]:
             data.ctrl[:] = row
             mujoco.mj_step(model, data)
@@ -166,8 +169,9 @@ def main(argv=None) -> int:
     parser.add_argument("--sequences", type=int, default=200)
     parser.add_argument("--macros", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--arcs", action="store_true", help="the 6-macro gait (ARC_LEFT, ARC_RIGHT)")
     args = parser.parse_args(argv)
-    cfg = GaitConfig()
+    cfg = GaitConfig(arcs=args.arcs)
     t_start = time.perf_counter()
     print(f"gait benchmark: {cfg}")
     print(f"  {cfg.steps_per_macro} steps/macro, {args.nthread} threads, mujoco {mujoco.__version__}")
@@ -209,10 +213,20 @@ def main(argv=None) -> int:
         report("  translational drift per macro", drift, "cm", drift < 2.0, "< 2")
         report("  max tilt", math.degrees(math.acos(min(1.0, min_up.min()))), "deg", None)
 
+    for macro, sign in ((Macro.ARC_LEFT, 1), (Macro.ARC_RIGHT, -1))[:2 * cfg.arcs]:
+        print(f"{macro.name} (32 sims, random 5-macro prefix, 12 {macro.name}, first 2 skipped)")
+        (fwd, left, dyaw), min_up = steady(cfg, macro, args.nthread, seed=3)
+        turn = sign * dyaw.mean()
+        report("turn per macro (toward its side)", turn, "deg", 8 <= turn <= 16, "[8, 16]")
+        report("  forward per macro", fwd.mean() * 100, "cm", fwd.mean() >= 0.05, ">= 5")
+        report("  sideways per macro (+ = left)", left.mean() * 100, "cm", None)
+        report("  max tilt", math.degrees(math.acos(min(1.0, min_up.min()))), "deg", None)
+
     print("WAIT (32 sims: random 5-macro prefix, 5 FORWARD, 3 WAIT to stop, then 10 WAIT measured)")
     nsim = 32
     rng = np.random.default_rng(2)
-    acts = np.concatenate([rng.integers(0, len(Macro), (nsim, 5)), [[Macro.FORWARD] * 5 + [Macro.WAIT] * 13] * nsim], 1)
+    stop_walk = [[Macro.FORWARD] * 5 + [Macro.WAIT] * 13] * nsim
+    acts = np.concatenate([rng.integers(0, cfg.num_macros, (nsim, 5)), stop_walk], 1)
     runner = BatchRunner(cfg, nsim, args.nthread)
     poses, _, _ = runner.run(acts)
     stop = np.linalg.norm(poses[:, 13, :2] - poses[:, 10, :2], axis=1).mean() * 100
@@ -225,14 +239,14 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     runner = BatchRunner(cfg, args.sequences, args.nthread)
-    acts = rng.integers(0, len(Macro), (args.sequences, args.macros))
+    acts = rng.integers(0, cfg.num_macros, (args.sequences, args.macros))
     poses, min_up, bad = runner.run(acts)
     elapsed = time.perf_counter() - t0
     fallen = (min_up < 0.5) | bad | ~np.all(np.isfinite(poses), axis=(1, 2))
     report("falls (upright < 0.5 or NaN)", int(fallen.sum()), "", int(fallen.sum()) == 0, "== 0")
     report("  max tilt over all sequences", math.degrees(math.acos(min(1.0, min_up.min()))), "deg", None)
     fwd, left, dyaw = macro_effects(poses)
-    for macro in Macro:
+    for macro in list(Macro)[:cfg.num_macros]:
         sel = acts == macro
         print(
             f"    {macro.name:<10s} in random sequences: forward {fwd[sel].mean() * 100:6.2f} +- "

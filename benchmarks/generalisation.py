@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 import guidedog.envs as ge  # noqa: E402
 from guidedog.analysis.processes import train_recipe  # noqa: E402
 from guidedog.analysis.statistics import bootstrap_mean_ci  # noqa: E402
-from guidedog.envs import Macro, mazes  # noqa: E402
+from guidedog.envs import BASIC_MACROS, mazes  # noqa: E402
 
 METRICS = ("success_rate", "collision_free_success_rate", "spl", "collisions", "fell", "median_steps_to_goal")
 
@@ -65,7 +65,7 @@ def reference(policy: str, name: str, count: int, body: str = "quadruped") -> di
         while steps < sim.events_cfg.time_limit:
             steps += 1
             heading = np.arctan2(obs["heading"][:, 1], obs["heading"][:, 0])
-            action = follower(obs["gps"], heading) if policy == "follower" else rng.integers(0, len(Macro), 1)
+            action = follower(obs["gps"], heading) if policy == "follower" else rng.integers(0, BASIC_MACROS, 1)
             obs = sim.step(np.asarray(action, dtype=np.int64))
             collisions += int(obs["collision"][0, 0])
             if obs["terminated"][0, 0] or obs["truncated"][0, 0]:

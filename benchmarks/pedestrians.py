@@ -32,7 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # dm_control probes a GL backend on i
 import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
-from guidedog.envs import Layout, Macro, mazes  # noqa: E402
+from guidedog.envs import BASIC_MACROS, Layout, Macro, mazes  # noqa: E402
 from guidedog.envs.pedestrians import PEDESTRIAN_RADIUS, CrowdConfig, PedestrianRoutes  # noqa: E402
 
 CORRIDOR_TEXT = """
@@ -118,7 +118,7 @@ def dynamic_falls(mode: str, episodes: int, macros: int = 100) -> dict:
                 break
         env.task.place_robot(env.physics, xy, yaw=rng.uniform(-np.pi, np.pi), settle=True)
         for _ in range(macros):
-            ts = env.step(rng.randint(len(Macro)))
+            ts = env.step(rng.randint(BASIC_MACROS))
             total += 1
             collisions += int(ts.observation["collision"][0])
             clearance = min(clearance, float(routes.wall_clearance(data.qpos[idx.ped_qpos]).min()))

@@ -13,7 +13,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 import guidedog.envs as ge
-from guidedog.envs import EVENT_KEYS, FlatObservation, Layout, Macro, ResetDistribution, make_env
+from guidedog.envs import BASIC_MACROS, EVENT_KEYS, FlatObservation, Layout, Macro, ResetDistribution, make_env
 from guidedog.envs.handler import HANDLER_KEYS
 
 CORRIDOR = """
@@ -39,7 +39,7 @@ def test_check_env_specs_and_keys():
         assert key in td.keys(), key
     assert "observation" not in td.keys() and "timeout" not in td.keys()  # named keys only, one spelling
     assert td["collision"].dtype == torch.bool and td["gps"].dtype == torch.float64  # the world's precision
-    assert env.action_spec.n == len(Macro)
+    assert env.action_spec.n == BASIC_MACROS
     flat = TransformedEnv(env, FlatObservation())
     check_env_specs(flat)
     assert flat.reset()["observation"].shape == (3, 2 + 2 + 2 + 36 + 3 + 3 + 1 + 1)
@@ -65,7 +65,7 @@ def test_flat_observation_is_bit_identical_to_what_the_env_packed_before():
     td = flat.reset()
     same(td["observation"])
     resets = 0
-    for a in np.random.default_rng(0).integers(0, len(Macro), size=(40, 4)):
+    for a in np.random.default_rng(0).integers(0, BASIC_MACROS, size=(40, 4)):
         td = flat.step(td.set("action", torch.from_numpy(a)))
         same(td["next", "observation"])
         td = step_mdp(td)
@@ -87,7 +87,7 @@ def test_n1_reproduces_the_dm_control_task_step_for_step(options):
     benv = make_env("dynamic", num_envs=1, seed=5, **options)
     ts, td = env.reset(), benv.reset()
     assert np.allclose(ts.observation["gps"], td["gps"][0].numpy(), atol=1e-6)
-    actions = np.random.default_rng(1).integers(0, len(Macro), size=40)
+    actions = np.random.default_rng(1).integers(0, BASIC_MACROS, size=40)
     sim = benv.sim
     for a in actions:
         ts = env.step(a)
@@ -235,7 +235,7 @@ def test_gymnasium_adapter_passes_the_checker():
     for env_id in ("GuideDog/Simple-v0", "GuideDog/Dynamic-v0"):
         env = gym.make(env_id)
         check_env(env.unwrapped, skip_render_check=True)
-        assert env.action_space == gym.spaces.Discrete(len(Macro))
+        assert env.action_space == gym.spaces.Discrete(BASIC_MACROS)
     env = gym.make("GuideDog/Simple-v0")
     obs, info = env.reset(seed=0)
     obs2, _ = env.reset(seed=0)

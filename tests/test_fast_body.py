@@ -9,7 +9,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
-from guidedog.envs import Layout, Macro  # noqa: E402
+from guidedog.envs import BASIC_MACROS, Layout, Macro  # noqa: E402
 from guidedog.envs.bodies import make_body  # noqa: E402
 from guidedog.envs.fast_body import FastMotion  # noqa: E402
 
@@ -30,7 +30,7 @@ def test_n1_batched_matches_its_dm_control_task_step_for_step():
     obs, ts = sim.reset(), env.reset()
     rng = np.random.default_rng(1)
     for _ in range(40):
-        action = int(rng.integers(0, len(Macro)))
+        action = int(rng.integers(0, BASIC_MACROS))
         obs, ts = sim.step(np.array([action])), env.step(action)
         for key in ("gps", "heading", "lidar", "gyro", "velocity", "accelerometer", "goal_vector", "touch",
                     "collision"):

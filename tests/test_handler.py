@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import guidedog.envs as ge
-from guidedog.envs import Layout, Macro, mazes
+from guidedog.envs import BASIC_MACROS, Layout, Macro, mazes
 from guidedog.envs.handler import HANDLER_KEYS, HandlerConfig, HandlerFollower
 from guidedog.envs.simulator import BatchedSimulator
 
@@ -110,7 +110,7 @@ def test_n1_batched_reproduces_the_dm_control_task_with_the_handler(body):
     for key in HANDLER_KEYS:
         assert np.array_equal(ts.observation[key], obs[key][0].astype(float)), key
     handler_qpos = env.task._index.handler.qpos
-    for a in np.random.default_rng(1).integers(0, len(Macro), size=70):
+    for a in np.random.default_rng(1).integers(0, BASIC_MACROS, size=70):
         ts, obs = env.step(a), sim.step(np.array([a]))
         for key in ("gps", "lidar", *HANDLER_KEYS):
             assert np.array_equal(ts.observation[key], obs[key][0].astype(float)), key
@@ -127,7 +127,7 @@ def test_generated_mazes_with_the_handler_run_as_the_dm_control_task():
     sim = BatchedSimulator(layouts=four, num_envs=1, seed=3, body="fast", time_limit=8, handler=True,
                            pedestrian_avoidance="sidestep")
     ts, obs = env.reset(), sim.reset()
-    for a in np.random.default_rng(2).integers(0, len(Macro), size=30):
+    for a in np.random.default_rng(2).integers(0, BASIC_MACROS, size=30):
         ts, obs = env.step(a), sim.step(np.array([a]))
         for key in ("gps", "handler_position", "harness_tension", "handler_collision"):
             np.testing.assert_allclose(np.ravel(ts.observation[key]), np.ravel(obs[key][0]), rtol=0, atol=1e-9)
@@ -149,7 +149,7 @@ def test_handler_off_is_todays_world_bit_for_bit(body):
         (b.model.nbody, b.model.nu, b.model.nsensor, b.model.ntendon)
     assert not any(k.startswith("handler") for k in a.reset())
     b.reset()
-    for act in np.random.default_rng(0).integers(0, len(Macro), size=(25, 2)):
+    for act in np.random.default_rng(0).integers(0, BASIC_MACROS, size=(25, 2)):
         oa, ob = a.step(act), b.step(act)
         for key in oa:
             assert np.array_equal(oa[key], ob[key]), key
@@ -159,7 +159,7 @@ def test_handler_off_is_todays_world_bit_for_bit(body):
 def test_the_handler_state_restores_exactly():
     sim = BatchedSimulator("dynamic", num_envs=2, seed=1, body="fast", handler=True)
     sim.reset()
-    actions = np.random.default_rng(3).integers(0, len(Macro), size=(20, 2))
+    actions = np.random.default_rng(3).integers(0, BASIC_MACROS, size=(20, 2))
     for act in actions[:10]:
         sim.step(act)
     state = sim.get_state()

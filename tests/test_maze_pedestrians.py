@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 from torchrl.envs.utils import check_env_specs
 
 import guidedog.envs as ge
-from guidedog.envs import GuideDogGymEnv, Macro, ResetDistribution, make_env, mazes
+from guidedog.envs import BASIC_MACROS, GuideDogGymEnv, Macro, ResetDistribution, make_env, mazes
 from guidedog.envs.pedestrians import parking_spots
 from guidedog.envs.simulator import BatchedSimulator
 
@@ -224,7 +224,7 @@ def test_load_takes_layouts_and_runs_as_the_batched_simulator(four, body):
     for _ in range(30):
         assert env.task.layout is sim.episode_layouts[0].maze
         names.add(env.task.layout.name)
-        action = int(rng.integers(0, len(Macro)))
+        action = int(rng.integers(0, BASIC_MACROS))
         ts, obs = env.step(action), sim.step(np.array([action]))
         for key in ("collision", "reached_goal", "timed_out"):
             assert ts.observation[key][0] == obs[key][0, 0], key

@@ -12,14 +12,14 @@ from torchrl.objectives import ClipPPOLoss, DQNLoss, HardUpdate
 from torchrl.objectives.value import GAE
 
 from guidedog.algorithms import get_algorithm
-from guidedog.envs import Macro, make_env, resolve_layout
+from guidedog.envs import BASIC_MACROS, make_env, resolve_layout
 from guidedog.modules import QTable, count_parameters, make_actor_critic, make_q_network
 
 OBS = 50
 
 
 class FakeEnv(EnvBase):
-    """Specs shaped like the guide-dog env with its transforms (flat 50-dim observation, ``Categorical(len(Macro))``
+    """Specs shaped like the guide-dog env with its transforms (flat 50-dim observation, ``Categorical(BASIC_MACROS)``
     action) with random dynamics."""
 
     def __init__(self, num_envs: int = 3, obs_size: int = OBS, num_states: int = 7):
@@ -31,7 +31,7 @@ class FakeEnv(EnvBase):
             state=Categorical(num_states, shape=(n,), dtype=torch.int64),
             shape=(n,),
         )
-        self.action_spec = Categorical(len(Macro), shape=(n,), dtype=torch.int64)
+        self.action_spec = Categorical(BASIC_MACROS, shape=(n,), dtype=torch.int64)
         self.reward_spec = Unbounded(shape=(n, 1))
         self.done_spec = Composite(
             {k: Categorical(2, shape=(n, 1), dtype=torch.bool) for k in ("done", "terminated", "truncated")},
@@ -127,7 +127,7 @@ def test_qtable_with_qvalue_and_egreedy(env, spec_of):
 def test_q_network_from_env(env):
     qnet = make_q_network(env)
     td = qnet(env.reset())
-    assert td["action_value"].shape == (*env.batch_size, len(Macro))
+    assert td["action_value"].shape == (*env.batch_size, BASIC_MACROS)
     assert count_parameters(qnet) == 276_996  # the thesis's layer sizes on the default 50-dim observation
     assert count_parameters(make_q_network(33)) == 272_644  # the thesis's exact count at 33 inputs
     small = make_q_network(OBS, num_actions=3, hidden=(16,))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import guidedog.envs as ge
-from guidedog.envs import EVENT_KEYS, Layout, Macro
+from guidedog.envs import BASIC_MACROS, EVENT_KEYS, Layout, Macro
 
 CORRIDOR = """
 ##########
@@ -43,7 +43,7 @@ def heading(obs):
 def test_specs_and_observation_keys():
     env = corridor_env()
     spec = env.action_spec()
-    assert isinstance(spec, dm_env.specs.DiscreteArray) and spec.num_values == len(Macro) == 4
+    assert isinstance(spec, dm_env.specs.DiscreteArray) and spec.num_values == BASIC_MACROS == 4
     ts = env.reset()
     obs = ts.observation
     for key in ("lidar", "gps", "heading", "gyro", "accelerometer", "upright", "velocity", "goal_vector", "touch",
@@ -181,7 +181,7 @@ def _trajectory(seed, actions):
 
 
 def test_same_seed_same_trajectory():
-    actions = np.random.default_rng(0).integers(0, len(Macro), size=15)
+    actions = np.random.default_rng(0).integers(0, BASIC_MACROS, size=15)
     a, b = _trajectory(1, actions), _trajectory(1, actions)
     assert np.array_equal(a, b)
     c = _trajectory(2, actions)

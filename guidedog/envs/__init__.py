@@ -9,7 +9,7 @@ import importlib
 import guidedog  # noqa: F401 - sets MUJOCO_GL for headless machines before mujoco is imported
 from guidedog.envs.events import EVENT_KEYS, EventConfig, ThesisReward, detect_events
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, observation_scales, pack_observation
-from guidedog.envs.gait import GaitConfig, Macro, control_tables
+from guidedog.envs.gait import BASIC_MACROS, GaitConfig, Macro, control_tables
 from guidedog.envs.gym import GuideDogGymEnv, register_envs
 from guidedog.envs.handler import HandlerConfig
 from guidedog.envs.layout import Layout, LayoutError, PedestrianRoute, builtin_names, resolve_layout
@@ -38,7 +38,8 @@ def __getattr__(name):
     raise AttributeError(f"module 'guidedog.envs' has no attribute {name!r}")
 
 
-__all__ = [*_LAZY, "BatchedSimulator", "DEFAULT_OBSERVATION_KEYS", "EVENT_KEYS", "GuideDogGymEnv", "Randomisation",
+__all__ = [*_LAZY, "BASIC_MACROS", "BatchedSimulator", "DEFAULT_OBSERVATION_KEYS", "EVENT_KEYS", "GuideDogGymEnv",
+    "Randomisation",
     "ResetDistribution", "register_envs",
     "EventConfig", "GaitConfig", "HandlerConfig", "Layout", "LayoutError", "LidarConfig", "Macro", "Navigate",
     "PedestrianRoute",

@@ -14,7 +14,6 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from guidedog.envs.events import EVENT_KEYS
-from guidedog.envs.gait import Macro
 from guidedog.envs.layout import Layout
 from guidedog.envs.simulator import BatchedSimulator, Randomisation, ResetDistribution
 
@@ -30,9 +29,9 @@ class GuideDogEnv(EnvBase):
     "accelerometer", "upright", "velocity", "goal_vector" (egocentric), "route_hint" (the direction, in the
     robot's frame, to a point ~1 m down the geodesic route), "touch", "geodesic_distance" (metres to the goal along
     the grid) and the bool events "collision", "fell", "reached_goal", "timed_out", "diverged" (the physics broke
-    down: the episode ends, the sub-env is reset). The action is
-    a ``Categorical(len(Macro))`` macro index. Reward: the thesis scheme (:class:`~guidedog.envs.ThesisReward`;
-    swap it with a reward transform).
+    down: the episode ends, the sub-env is reset). The action is a ``Categorical(gait.num_macros)`` macro index
+    (4; 6 with ``arcs=True``). Reward: the thesis scheme (:class:`~guidedog.envs.ThesisReward`; swap it with a
+    reward transform).
 
     ``end_on`` (bool event keys, e.g. ``("collision",)``): an episode also ends, terminated, at the first macro
     with any of them, so a learner pays for a collision with the rest of the episode (training worlds only:
@@ -96,7 +95,7 @@ class GuideDogEnv(EnvBase):
             {RESET_PROBABILITY: Bounded(0.0, 1.0, shape=(n, 1), dtype=torch.float32, device=self.device)},
             shape=(n,), device=self.device,
         )
-        self.action_spec = Categorical(len(Macro), shape=(n,), dtype=torch.int64, device=self.device)
+        self.action_spec = Categorical(self.sim.gait.num_macros, shape=(n,), dtype=torch.int64, device=self.device)
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(
             {k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device)
@@ -150,8 +149,8 @@ class GuideDogEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
         if action.dtype.is_floating_point:
-            raise TypeError(f"action must be integer macro indices (Categorical({len(Macro)})), got dtype "
-                            f"{action.dtype}")
+            raise TypeError(f"action must be integer macro indices (Categorical({self.sim.gait.num_macros})), "
+                            f"got dtype {action.dtype}")
         self._remember_probability(tensordict)
         values = self.sim.step(action.reshape(self.sim.num_envs).cpu().numpy())
         if self.end_on:  # the episode ends here, a termination (no bootstrap), the sub-env resets like any other

@@ -73,7 +73,10 @@ class FastBodyDriver:
 
     def __init__(self, gait: GaitConfig, motion: FastMotion | None = None):
         self.gait = gait
-        self.motion = motion or FastMotion()
+        self.motion = motion or FastMotion.fitted(arcs=gait.arcs)
+        if self.motion.num_macros != gait.num_macros:
+            raise ValueError(f"the fast body's motion model has {self.motion.num_macros} macros, the gait "
+                             f"{gait.num_macros} (arcs={gait.arcs})")
         self.steps_per_macro = SUBSTEPS
         self.timestep = gait.macro_duration / SUBSTEPS
 

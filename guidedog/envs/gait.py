@@ -1,12 +1,15 @@
-"""Open-loop trot for the scaled quadruped: 4 macro-actions as precomputed control tables.
+"""Open-loop trot for the scaled quadruped: 4 macro-actions (6 with arcs) as precomputed control tables.
 
-Each macro (forward, turn left, turn right, wait) is a fixed stretch of sim time whose actuator targets
+Each macro (forward, turn left, turn right, wait; with ``arcs=True`` also arc left and arc right) is a fixed
+stretch of sim time whose actuator targets
 are known in advance, so N robots can be stepped in C (``mujoco.batch`` / ``mujoco.rollout``) with no
 Python per physics step. The trot: diagonal pairs (front_left + back_right, front_right + back_left) in
 antiphase; per leg a yaw sweep (the stride), a lift (foot up on swing, push down on stance) and an
 extend (radial reach). The phase starts at pi/2, so every yaw target is 0 at each macro boundary and
 the lift/extend waves are identical in all moving macros: switching between them never jumps a target.
-WAIT is the constant standing pose.
+WAIT is the constant standing pose. An arc is the forward trot with a turn's rotational sweep added, so
+the dog turns while it walks (a fraction of an on-the-spot turn a macro), as a guide dog steers round a
+corner without stopping and swinging its handler about.
 
 Calibrated at the default timestep (5 ms: 60 physics steps a 0.3 s macro) with the default robot
 (``robot.DEFAULT_ARMATURE_FACTOR``) by ``benchmarks/gait.py``; speed and turn rate depend on both.
@@ -43,12 +46,18 @@ CTRL_RANGE = np.array([[-1.0, 1.0], [-1.0, 1.1], [-0.8, 0.8]])
 
 
 class Macro(enum.IntEnum):
-    """The agent's 4 actions."""
+    """The agent's actions: the first :data:`BASIC_MACROS` always, the arcs with ``GaitConfig(arcs=True)``."""
 
     FORWARD = 0
     TURN_LEFT = 1
     TURN_RIGHT = 2
     WAIT = 3
+    ARC_LEFT = 4
+    ARC_RIGHT = 5
+
+
+BASIC_MACROS = 4
+"""The thesis's action set (FORWARD, TURN_LEFT, TURN_RIGHT, WAIT): every world without arcs."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +70,8 @@ class GaitConfig:
     - ``lift``: foot raised by this on swing and pushed down by it on stance (lift = stand - lift sin).
     - ``extend``: radial reach added on swing (negative: the leg folds in to clear the ground).
     ``lift`` and ``extend`` are shared by all moving macros, so switching between them is smooth.
+    - ``arcs``: add ARC_LEFT and ARC_RIGHT (6 macros; off: the thesis's 4); ``arc_yaw``: the rotational sweep
+      an arc adds to FORWARD's (in turn_yaw's units).
 
     Defaults, measured at 5 ms by ``benchmarks/gait.py``: 0.275 m/s forward (8.3 cm a macro), +-91.5 deg/s
     turning (27.5 deg a macro) with < 0.5 mm drift, < 0.01 cm/s drift in WAIT, at most 8.9 deg tilt and 0 falls
@@ -79,6 +90,8 @@ class GaitConfig:
     lift: float = 0.6
     stand_extend: float = -0.3
     extend: float = -0.3
+    arcs: bool = False
+    arc_yaw: float = 0.075
 
     def __post_init__(self):
         if not 0 < self.timestep <= MAX_TIMESTEP:
@@ -104,6 +117,7 @@ class GaitConfig:
         for name, lo, hi, value in (
             ("forward_yaw", 0.0, CTRL_RANGE[0, 1], abs(self.forward_yaw)),
             ("turn_yaw", 0.0, CTRL_RANGE[0, 1], abs(self.turn_yaw)),
+            ("forward_yaw + arc_yaw", 0.0, CTRL_RANGE[0, 1], abs(self.forward_yaw) + abs(self.arc_yaw)),
             ("stand_lift - lift", *CTRL_RANGE[1], self.stand_lift - abs(self.lift)),
             ("stand_lift + lift", *CTRL_RANGE[1], self.stand_lift + abs(self.lift)),
             ("stand_extend - extend", *CTRL_RANGE[2], self.stand_extend - abs(self.extend)),
@@ -116,6 +130,11 @@ class GaitConfig:
     def steps_per_macro(self) -> int:
         return int(round(self.macro_duration / self.timestep))
 
+    @property
+    def num_macros(self) -> int:
+        """How many macros the agent chooses from: 6 with arcs, else 4 (``Macro``'s first ones)."""
+        return len(Macro) if self.arcs else BASIC_MACROS
+
 
 def stand_pose(cfg: GaitConfig = GaitConfig()) -> np.ndarray:
     """The (12,) control of the standing pose (WAIT), in actuator order."""
@@ -126,7 +145,7 @@ def stand_pose(cfg: GaitConfig = GaitConfig()) -> np.ndarray:
 
 
 def control_tables(cfg: GaitConfig = GaitConfig()) -> np.ndarray:
-    """Controls for every physics step of every macro: (4, steps_per_macro, 12), indexed by ``Macro``.
+    """Controls for every physics step of every macro: (num_macros, steps_per_macro, 12), indexed by ``Macro``.
 
     Row k is applied for the step from t = k * timestep to (k + 1) * timestep; the tables are periodic,
     so row 0 of any macro continues row -1 of any moving macro with no jump in yaw.
@@ -145,14 +164,16 @@ def control_tables(cfg: GaitConfig = GaitConfig()) -> np.ndarray:
             -cfg.turn_yaw * np.ones(len(LEGS)),  # TURN_LEFT: stance feet swept clockwise
             cfg.turn_yaw * np.ones(len(LEGS)),  # TURN_RIGHT
             np.zeros(len(LEGS)),  # WAIT
+            cfg.forward_yaw * _FORWARD_SIGN - cfg.arc_yaw * np.ones(len(LEGS)),  # ARC_LEFT: forward + a left sweep
+            cfg.forward_yaw * _FORWARD_SIGN + cfg.arc_yaw * np.ones(len(LEGS)),  # ARC_RIGHT
         ]
-    )  # (4 macros, 4 legs)
-    tables = np.empty((len(Macro), n, len(LEGS), 3))
+    )[:cfg.num_macros]  # (macros, 4 legs)
+    tables = np.empty((cfg.num_macros, n, len(LEGS), 3))
     tables[..., 0] = yaw_sign[:, None, :] * sweep[None]
     tables[..., 1] = lift[None]
     tables[..., 2] = extend[None]
     tables[Macro.WAIT] = stand_pose(cfg).reshape(len(LEGS), 3)
-    tables = tables.reshape(len(Macro), n, NUM_ACTUATORS)
+    tables = tables.reshape(cfg.num_macros, n, NUM_ACTUATORS)
     lo = np.tile(CTRL_RANGE[:, 0], len(LEGS))
     hi = np.tile(CTRL_RANGE[:, 1], len(LEGS))
     return np.clip(tables, lo, hi)

@@ -1,7 +1,7 @@
 """gymnasium adapter: ``gymnasium.make("GuideDog/Simple-v0")`` / ``"GuideDog/Dynamic-v0"`` after
 ``import guidedog.envs``, so Stable-Baselines3 or CleanRL train on the same world.
 
-One robot, ``Discrete(len(Macro))`` macro-actions and the flat observation vector that
+One robot, ``Discrete(gait.num_macros)`` macro-actions and the flat observation vector that
 :class:`~guidedog.envs.transforms.FlatObservation` builds for the TorchRL env (the same keys, scales and packing
 function: :mod:`guidedog.envs.flat`); the dict of every sensor and event is in ``info``. Episodes truncate at the
 world's own ``time_limit``.
@@ -18,7 +18,6 @@ from gymnasium import spaces
 
 from guidedog.envs.events import EVENT_KEYS
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, pack_observation, resolve_scales
-from guidedog.envs.gait import Macro
 from guidedog.envs.layout import Layout
 from guidedog.envs.simulator import BatchedSimulator
 
@@ -51,7 +50,7 @@ class GuideDogGymEnv(gym.Env):
         self._renderer = None
         self.observation_keys = tuple(observation_keys)
         self._scales = resolve_scales(self.observation_keys, scales, max_range=self.sim.lidar_cfg.max_range)
-        self.action_space = spaces.Discrete(len(Macro))
+        self.action_space = spaces.Discrete(self.sim.gait.num_macros)
         self._values: dict[str, np.ndarray] = self.sim.observation()
         size = self._flat().shape[-1]
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
@@ -71,7 +70,7 @@ class GuideDogGymEnv(gym.Env):
 
     def step(self, action):
         if not self.action_space.contains(action):
-            raise ValueError(f"action must be in Discrete({len(Macro)}), got {action!r}")
+            raise ValueError(f"action must be in Discrete({self.sim.gait.num_macros}), got {action!r}")
         self._values = self.sim.step(np.array([int(action)]))
         v = self._values
         info = self._info()

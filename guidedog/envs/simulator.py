@@ -429,8 +429,8 @@ class BatchedSimulator:
         actions = np.asarray(actions).reshape(-1)
         if actions.shape != (self.num_envs,):
             raise ValueError(f"expected {self.num_envs} actions, got shape {actions.shape}")
-        if actions.dtype.kind not in "iu" or actions.min() < 0 or actions.max() >= len(Macro):
-            raise ValueError(f"actions must be macro indices in [0, {len(Macro)}), got {actions}")
+        if actions.dtype.kind not in "iu" or actions.min() < 0 or actions.max() >= self.gait.num_macros:
+            raise ValueError(f"actions must be macro indices in [0, {self.gait.num_macros}), got {actions}")
         idx = self.index
         control = self._control
         noise = self._body_noise[np.arange(self.num_envs), np.minimum(self.steps, self._body_noise.shape[1] - 1)]

@@ -151,7 +151,7 @@ class Navigate(composer.Task):
         return self._body
 
     def action_spec(self, physics):
-        return specs.DiscreteArray(len(Macro), name="macro")
+        return specs.DiscreteArray(self._gait.num_macros, name="macro")
 
     def _build_observables(self, camera: bool, camera_size: tuple[int, int]):
         n = self._steps_per_macro
@@ -293,8 +293,8 @@ class Navigate(composer.Task):
 
     def before_step(self, physics, action, random_state):
         action = int(np.asarray(action).reshape(()))
-        if not 0 <= action < len(Macro):
-            raise ValueError(f"action must be a macro index in [0, {len(Macro)}), got {action}")
+        if not 0 <= action < self._gait.num_macros:
+            raise ValueError(f"action must be a macro index in [0, {self._gait.num_macros}), got {action}")
         self._action = action
         self._substep = 0
         self._contacts = np.zeros((self._steps_per_macro, len(self._index.contact_rows)))

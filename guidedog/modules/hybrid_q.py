@@ -18,7 +18,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
-from guidedog.envs.gait import Macro
+from guidedog.envs.gait import BASIC_MACROS
 from guidedog.modules.qtable import QTable
 
 __all__ = ["BoundedResidual", "HybridQ", "SelectFeatures", "distance_prior", "make_residual"]
@@ -100,7 +100,7 @@ class HybridQ(TensorDictModuleBase):
         self,
         num_states: int,
         observation_size: int,
-        num_actions: int = len(Macro),
+        num_actions: int = BASIC_MACROS,
         hidden: Sequence[int] = (64, 64),
         init: float = 0.0,
         residual: nn.Module | None = None,

@@ -20,7 +20,7 @@ from torch import nn
 from torchrl.data import Categorical
 from torchrl.modules import MLP, ActorValueOperator, ProbabilisticActor, ValueOperator
 
-from guidedog.envs.gait import Macro
+from guidedog.envs.gait import BASIC_MACROS
 
 __all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "count_parameters", "make_actor_critic",
            "make_q_network"]
@@ -39,7 +39,7 @@ def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
 def _sizes(source, in_key: NestedKey, num_actions: int | None) -> tuple[int, int]:
     """(observation size, number of actions) from an int or from an env's specs."""
     if isinstance(source, int):
-        return source, len(Macro) if num_actions is None else num_actions
+        return source, BASIC_MACROS if num_actions is None else num_actions
     obs_spec = source.observation_spec[in_key]
     obs_size = int(obs_spec.shape[-1])
     if num_actions is None:
@@ -62,7 +62,7 @@ def make_q_network(
     """An MLP Q-network ``in_key -> out_key`` (``(*batch, num_actions)``), the thesis's 3-hidden-layer DQN by default.
 
     ``observation_size`` is an int or an env (its ``observation_spec[in_key]`` and ``action_spec.n`` are read;
-    ``num_actions`` defaults to the env's, or ``len(Macro)``). Append ``QValueModule`` for the greedy action and
+    ``num_actions`` defaults to the env's, or the 4 basic macros). Append ``QValueModule`` for the greedy action and
     pass the pair to ``DQNLoss``. Defaults: 276,996 parameters on the 50-dim observation (272,644 at 33 inputs, the
     thesis).
     """

@@ -20,7 +20,7 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     probability, on the cells ``curriculum_cells`` names), ``train_time_limit`` for training episodes
     (evaluation episodes always get the full ``time_limit``), random goals (``goal=random``, training only:
     evaluation keeps the layout's goal), ``end_on`` (training only: episodes end at those events), how
-    pedestrians give way, which body walks (``body`` in training, ``eval_body`` in evaluations), the handler
+    pedestrians give way, which body walks (``body`` in training, ``eval_body`` in evaluations), the arcs, the handler
     (when on) and, with ``train_mazes``, the generated mazes training walks (a different one per sub-env)."""
     if cfg.curriculum_cells not in CURRICULUM_CELLS:
         raise ValueError(f"curriculum_cells must be 'route' or 'free', got {cfg.curriculum_cells!r}")
@@ -32,6 +32,8 @@ def world_options(cfg, curriculum: bool, training: bool = False) -> dict:
     time_limit = cfg.train_time_limit if training and cfg.train_time_limit > 0 else cfg.time_limit
     options = {"time_limit": time_limit, "reset": reset or None, "pedestrian_avoidance": cfg.pedestrian_avoidance,
                "body": cfg.body if training else evaluation_body(cfg)}
+    if cfg.arcs:  # likewise: a world without arcs gets exactly the options it always got
+        options["arcs"] = True
     if cfg.handler:  # only then: the world without a handler gets exactly the options it always got
         options.update(dataclasses.asdict(cfg.handler_config()))
     if training and cfg.end_on:
