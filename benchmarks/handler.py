@@ -1,13 +1,13 @@
 """The handler's table (issue 16): train seeds of the handler recipe, score each final policy with the handler,
 and the baseline: a policy trained without a handler, evaluated with one.
 
-    python benchmarks/handler.py [--seeds 3] [--episodes 100] [--out runs/handler] [--warmup-frames 300000]
+    python benchmarks/handler.py [--seeds 3] [--episodes 100] [--out runs/handler] [--warmup-frames 600000]
         [--baseline runs/ppo_dynamic_s0 ...] [--recipe recipes/ppo_handler.py] [--set key=value ...]
         [--finetune-set key=value ...]
 
 Each seed trains in two stages (recipes/ppo_handler.py says why): ``<recipe>_s<seed>_warmup``, the recipe with the
-handler's reward terms at 0 for ``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the recipe (its
-handler-aware reward) from the warm-up's final weights (``init_from``), ``--finetune-set`` on top;
+handler's reward terms at 0 and no ``end_on`` for ``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the
+recipe (its handler-aware reward) from the warm-up's final weights (``init_from``), ``--finetune-set`` on top;
 ``--warmup-frames 0``: one stage. Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint
 is resumed, one without is started again; evaluations already written are read back
 (``<run>/eval/handler_benchmark.json``, and ``<out>/baseline.json``). Each run's final policy (``last.pt``) plays
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every run")
     parser.add_argument("--finetune-set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="overrides for the second stage only (after --set), e.g. end_on=[handler_collision]")
-    parser.add_argument("--warmup-frames", type=int, default=300_000,
+    parser.add_argument("--warmup-frames", type=int, default=600_000,
                         help="macro-steps of the first stage, without the handler's reward terms (0: none)")
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
         start = []
         if args.warmup_frames > 0:
             warmup = out / f"{name}_s{seed}_warmup"
-            off = ["handler_collision_reward=0", "handler_clearance_reward=0", "handler_tension_reward=0"]
+            off = ["handler_collision_reward=0", "handler_clearance_reward=0", "handler_tension_reward=0", "end_on=[]"]
             train_recipe(args.recipe, warmup, seed, [*args.set, *off, f"total_frames={args.warmup_frames}"])
             start = [f"init_from={warmup}"]
         train_recipe(args.recipe, run_dir, seed, [*args.set, *args.finetune_set, *start])

@@ -6,8 +6,10 @@ step aside, on the fast body, reading the route hint; scored on the held-out set
 
 The same PPO as recipes/ppo_dynamic.py (the library's build), with other defaults: each of the 256 sub-envs walks
 its own maze of 1000 from the training stream (never a held-out one), a new maze every episode, a random goal
-3 m or more from its start (the held-out sets' are 6 m or more), two pedestrian loops a maze. A collision costs
-0.2, not 1: with -1 the first attempt learnt to stand still (greedy: WAIT in 600 of 600 macros at 500k frames).
+3 m or more from its start (the held-out sets' are 6 m or more), two pedestrian loops a maze, and the arcs (two
+macros that turn while they walk, so it lines up with the route hint without stopping: 6 actions). A collision
+costs 0.2, not 1: with -1 the first attempt learnt to stand still (greedy: WAIT in 600 of 600 macros at 500k
+frames).
 Periodic evaluations are zero-shot, on the built-in `dynamic` map. The fast body's batches want larger PPO
 batches (benchmarks/train_throughput.py --body fast).
 """
@@ -22,6 +24,7 @@ DEFAULTS = dict(
     algorithm="ppo", layout="dynamic", body="fast", observation_mode="route_hint",
     train_mazes=1000, maze_pedestrians=2, pedestrian_avoidance="sidestep", goal="random", min_goal_distance=3.0,
     collision_reward=-0.2, num_envs=256,
+    arcs=True,  # the dog steers while it walks: held-out 81/39 -> 86-87/49-50 on the quadruped (docs/generalisation.md)
     frames_per_batch=8192, minibatch_size=2048, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
     lr_end=0.0,  # measured so (docs/generalisation.md); ppo's default now ends at 1e-4
     end_on=(),  # and without ppo's end-at-a-collision default

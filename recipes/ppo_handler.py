@@ -2,7 +2,7 @@
 that minds the handler, composed from the library's parts as recipes/ppo_dynamic.py is.
 
     python recipes/ppo_handler.py [key=value ...]                 # --help lists every key; handler_side=right too
-    python recipes/ppo_handler.py handler_collision_reward=0 handler_clearance_reward=0 run_dir=runs/warmup
+    python recipes/ppo_handler.py handler_collision_reward=0 handler_clearance_reward=0 end_on=[] run_dir=runs/warmup
     python recipes/ppo_handler.py init_from=runs/warmup           # then the handler-aware reward, from its weights
     guidedog eval runs/ppo_dynamic_s0_handler episodes=100        # team success of the final policy
     python benchmarks/handler.py                                  # both stages for 3 seeds: the table
@@ -11,7 +11,10 @@ What changes against ppo_dynamic: ``handler=on`` (the world gains the handler; t
 velocity, harness tension and "handler collided" bit besides the thesis's keys), and two reward terms for it
 (:class:`~guidedog.envs.transforms.HandlerReward`): -0.5 for each macro the handler touches a wall or a pedestrian,
 and clearance shaping, -1 per metre the handler's clearance falls short of 0.15 m, paid before it touches
-anything. Everything else is ppo_dynamic's (progress shaping, the free-cell start curriculum, 300k macro-steps).
+anything; training episodes end at the handler's first collision (``end_on``); the arcs (``arcs=true``: the dog
+turns while it walks, so its handler follows a curve instead of being swung round an on-the-spot turn); 600k
+macro-steps on the fast body (64 sub-envs), every evaluation on the quadruped. Everything else is ppo_dynamic's
+(progress shaping, the free-cell start curriculum).
 
 Why two stages: from scratch, the handler's penalties stop the dog before it learns to walk. A random dog jams
 its handler against walls ~150 macros an episode, and standing still is the only safe thing (measured on the
@@ -43,7 +46,8 @@ from guidedog.training.envs import uses_curriculum, world_options
 DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collision_reward=-0.5,
                 handler_clearance_reward=-1.0, handler_clearance_margin=0.15,
                 lr_end=0.0,  # measured so (docs/handler.md); ppo's default now ends at 1e-4
-                body="quadruped", num_envs=32, total_frames=300_000, end_on=())  # and before ppo's fast-body defaults
+                arcs=True,  # the dog steers while it walks: team success 0% -> 52% on the quadruped (docs/handler.md)
+                body="fast", num_envs=64, total_frames=600_000, end_on=("handler_collision",))
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):
