@@ -75,8 +75,8 @@ class NavigationConfig(RunConfig):
                                          "quadruped (what results count on, whatever body trained) | fast | same "
                                          "(the training body)", choices=(*BODIES, "same"),
                             legacy="same")  # runs saved before it evaluated on their training body
-    arcs: bool = option(False, "two more macros, ARC_LEFT and ARC_RIGHT: the trot turning while it walks (~11 "
-                               "degrees and ~7 cm a macro), so the dog steers without stopping: 6 actions; off: the "
+    arcs: bool = option(False, "two more macros, ARC_LEFT and ARC_RIGHT: the trot turning while it walks (~14 "
+                               "degrees and ~8 cm a macro), so the dog steers without stopping: 6 actions; off: the "
                                "thesis's 4")
     handler: bool = option(False, "the person at the other end of the harness walks behind the dog (docs/handler.md): "
                                   "its observation keys, events, team success; on | off")
