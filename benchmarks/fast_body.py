@@ -34,7 +34,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # dm_control probes a GL backend on i
 import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
-from guidedog.envs import BASIC_MACROS, Layout, Macro  # noqa: E402
+from guidedog.envs import GaitConfig, Layout, Macro  # noqa: E402
 from guidedog.envs.events import egocentric  # noqa: E402
 
 OPEN_SIZE = 60  # cells of 0.5 m: a 30 m square, the robots start at its centre, 15 m from any wall
@@ -60,8 +60,9 @@ def move_between(before: dict, after: dict) -> np.ndarray:
     return np.column_stack([shift, np.angle(np.exp(1j * (yaw_of(after) - yaw_of(before))))])
 
 
-def num_macros() -> int:
-    return len(Macro) if WORLD.get("arcs") else BASIC_MACROS
+def world_macros() -> tuple[Macro, ...]:
+    """The macros of the world here (its gait's: 6 with --arcs, else 4)."""
+    return GaitConfig(**WORLD).macros
 
 
 def macro_moves(body: str, actions: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -92,32 +93,18 @@ def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray
         obs = sim.reset()
         previous, touching = np.full(sims, int(Macro.WAIT)), np.zeros(sims, dtype=bool)
         for _ in range(macros):
-            actions = rng.choice(num_macros(), size=sims, p=[0.35, 0.15, 0.15, 0.05, 0.15, 0.15] if WORLD.get("arcs")
-                                 else [0.55, 0.2, 0.2, 0.05])
+            share = [0.35, 0.15, 0.15, 0.05, 0.15, 0.15] if WORLD.get("arcs") else [0.55, 0.2, 0.2, 0.05]
+            actions = rng.choice(len(world_macros()), size=sims, p=share)
             before, obs = obs, sim.step(actions)
             rows.append(np.column_stack([previous, actions, touching, move_between(before, obs)]))
             previous, touching = actions, obs["collision"][:, 0].copy()
     return np.concatenate(rows)
 
 
-def contact_stats(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean, std and count per (previous, macro) of the macros that start in contact (the macro before collided)."""
-    m = num_macros()
-    mean, std, count = np.zeros((m, m, 3)), np.zeros((m, m, 3)), np.zeros((m, m), dtype=int)
-    touching = rows[rows[:, 2] == 1]
-    for p in range(m):
-        for a in range(m):
-            sel = touching[(touching[:, 0] == p) & (touching[:, 1] == a), 3:]
-            count[p, a] = len(sel)
-            if len(sel):
-                mean[p, a], std[p, a] = sel.mean(axis=0), sel.std(axis=0)
-    return mean, std, count
-
-
-def pair_stats(actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean, std and count of each (previous, macro) pair; the first macro's previous is WAIT (the settle)."""
-    previous = np.concatenate([np.full((len(actions), 1), int(Macro.WAIT)), actions[:, :-1]], axis=1)
-    m = num_macros()
+def grouped_stats(previous: np.ndarray, actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Mean, std and count of ``moves`` (..., 3) per (previous macro, macro), both arrays shaped like its leading
+    axes."""
+    m = len(world_macros())
     mean, std, count = np.zeros((m, m, 3)), np.zeros((m, m, 3)), np.zeros((m, m), dtype=int)
     for p in range(m):
         for a in range(m):
@@ -126,6 +113,18 @@ def pair_stats(actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, np.n
             if len(sel):
                 mean[p, a], std[p, a] = sel.mean(axis=0), sel.std(axis=0)
     return mean, std, count
+
+
+def contact_stats(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, std and count per (previous, macro) of the macros that start in contact (the macro before collided)."""
+    touching = rows[rows[:, 2] == 1]
+    return grouped_stats(touching[:, 0], touching[:, 1], touching[:, 3:])
+
+
+def pair_stats(actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, std and count of each (previous, macro) pair; the first macro's previous is WAIT (the settle)."""
+    previous = np.concatenate([np.full((len(actions), 1), int(Macro.WAIT)), actions[:, :-1]], axis=1)
+    return grouped_stats(previous, actions, moves)
 
 
 def report(name: str, value: float, unit: str, ok: bool | None, target: str = "") -> None:
@@ -184,7 +183,7 @@ def main(argv=None) -> int:
         "_MEAN", "_STD", "_CONTACT_MEAN", "_CONTACT_STD")
 
     rng = np.random.default_rng(0)
-    actions = rng.integers(0, num_macros(), size=(args.sims, args.macros))
+    actions = rng.integers(0, len(world_macros()), size=(args.sims, args.macros))
     t0 = time.perf_counter()
     quad = macro_moves("quadruped", actions)
     print(f"quadruped: {args.sims} x {args.macros} random macros on an open floor ({time.perf_counter() - t0:.0f} s)")
@@ -204,8 +203,8 @@ def main(argv=None) -> int:
     f_mean, f_std, _ = pair_stats(actions, fast)
 
     print("\nper (previous, macro): mean forward [m] and yaw [deg], quadruped -> fast (target: within 5%)")
-    for p in list(Macro)[:num_macros()]:
-        for a in list(Macro)[:num_macros()]:
+    for p in world_macros():
+        for a in world_macros():
             for axis, unit, floor, scale in ((0, "m", 0.01, 1.0), (2, "deg", np.radians(1), 180 / np.pi)):
                 q, f = q_mean[p, a, axis], f_mean[p, a, axis]
                 if abs(q) >= floor:
@@ -237,7 +236,7 @@ def main(argv=None) -> int:
     print("\nrandom macros from random cells of 6 training mazes: share of macros that collide, quadruped -> fast: "
           f"{q_rows[:, 2].mean():.3f} -> {f_rows[:, 2].mean():.3f}")
     print("macros that start in contact, mean forward / lateral [m] / yaw [rad], quadruped -> fast:")
-    for a in list(Macro)[:num_macros()]:
+    for a in world_macros():
         q = q_rows[(q_rows[:, 2] == 1) & (q_rows[:, 1] == a), 3:].mean(axis=0)
         f = f_rows[(f_rows[:, 2] == 1) & (f_rows[:, 1] == a), 3:].mean(axis=0)
         print(f"  {a.name:<10s} " + "  ".join(f"{x:+.4f} -> {y:+.4f}" for x, y in zip(q, f)))

@@ -120,7 +120,7 @@ def toe_diagonal(cfg) -> tuple[float, float]:
         return max(np.linalg.norm(p[0] - p[2]), np.linalg.norm(p[1] - p[3])) + 2 * radius
 
     standing, widest = diag(), 0.0
-    for macro in [m for m in Macro if m != Macro.WAIT and m < cfg.num_macros] * 3:
+    for macro in [m for m in cfg.macros if m != Macro.WAIT] * 3:
         for row in tables[macro]:
             data.ctrl[:] = row
             mujoco.mj_step(model, data)
@@ -246,7 +246,7 @@ def main(argv=None) -> int:
     report("falls (upright < 0.5 or NaN)", int(fallen.sum()), "", int(fallen.sum()) == 0, "== 0")
     report("  max tilt over all sequences", math.degrees(math.acos(min(1.0, min_up.min()))), "deg", None)
     fwd, left, dyaw = macro_effects(poses)
-    for macro in list(Macro)[:cfg.num_macros]:
+    for macro in cfg.macros:
         sel = acts == macro
         print(
             f"    {macro.name:<10s} in random sequences: forward {fwd[sel].mean() * 100:6.2f} +- "

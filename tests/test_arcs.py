@@ -25,6 +25,7 @@ OPEN = ge.Layout.from_text("\n".join(["#" * 14] + ["#" + "." * 12 + "#"] * 5 + [
 def test_arc_tables_are_forward_plus_a_turn_sweep_and_leave_the_four_macros_alone():
     basic, arcs = control_tables(GaitConfig()), control_tables(GaitConfig(arcs=True))
     assert basic.shape[0] == GaitConfig().num_macros == BASIC_MACROS == 4 and arcs.shape[0] == 6
+    assert GaitConfig().macros == tuple(Macro)[:4] and GaitConfig(arcs=True).macros == tuple(Macro)
     np.testing.assert_array_equal(arcs[:4], basic)  # the thesis's macros are the same controls with arcs on
     yaw = arcs[..., 0::3]
     sweep = yaw[Macro.TURN_RIGHT] / GaitConfig().turn_yaw  # the turns' rotational sweep per unit amplitude

@@ -135,6 +135,11 @@ class GaitConfig:
         """How many macros the agent chooses from: 6 with arcs, else 4 (``Macro``'s first ones)."""
         return len(Macro) if self.arcs else BASIC_MACROS
 
+    @property
+    def macros(self) -> tuple[Macro, ...]:
+        """The macros the agent chooses from, in index order."""
+        return tuple(Macro)[:self.num_macros]
+
 
 def stand_pose(cfg: GaitConfig = GaitConfig()) -> np.ndarray:
     """The (12,) control of the standing pose (WAIT), in actuator order."""
