@@ -31,6 +31,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from guidedog.algorithms.common import HANDLER_REWARD_KEYS  # noqa: E402
 from guidedog.analysis.processes import train_recipe  # noqa: E402
 from guidedog.analysis.statistics import iqm_ci  # noqa: E402
 from guidedog.training.evaluation import evaluate_run  # noqa: E402
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
         start = []
         if args.warmup_frames > 0:
             warmup = out / f"{name}_s{seed}_warmup"
-            off = ["handler_collision_reward=0", "handler_clearance_reward=0", "handler_tension_reward=0", "end_on=[]"]
+            off = [f"{key}=0" for key in HANDLER_REWARD_KEYS] + ["end_on=[]"]
             train_recipe(args.recipe, warmup, seed, [*args.set, *off, f"total_frames={args.warmup_frames}"])
             start = [f"init_from={warmup}"]
         train_recipe(args.recipe, run_dir, seed, [*args.set, *args.finetune_set, *start])

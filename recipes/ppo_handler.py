@@ -32,12 +32,12 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.common import handler_reward, linear, reward_transform
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.ppo import PPOConfig
 from guidedog.config import ConfigError
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation, HandlerReward
+from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
 from guidedog.modules import make_actor_critic
 from guidedog.training import assemble, config_from_cli, open_folder
@@ -56,8 +56,7 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
     to it, and per-episode totals with the handler's (collisions, near misses, clearance, path, tension, team
     arrival)."""
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
-    handler = HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward, cfg.handler_clearance_margin,
-                            cfg.handler_tension_reward)
+    handler = handler_reward(cfg)  # HandlerReward with the config's weights
     return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), reward_transform(cfg, layout), handler,
                                        EpisodeStatistics(handler=True)))
 

@@ -60,6 +60,8 @@ def test_a_bad_handler_key_is_a_one_line_config_error(override, message):
     assert message in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(ConfigError, match="'handler_collision_reward' needs handler=on"):
         apply_overrides(PPOConfig(), ["handler_collision_reward=-1"])
+    with pytest.raises(ConfigError, match="'handler_near_miss_reward' needs handler=on"):
+        apply_overrides(PPOConfig(), ["handler_near_miss_reward=-0.1"])
 
 
 def test_the_reward_terms_and_the_team_statistics():
@@ -69,9 +71,11 @@ def test_the_reward_terms_and_the_team_statistics():
     next_td = TensorDict({
         "reward": torch.zeros(2, 1), "handler_collision": torch.tensor([[True], [False]]),
         "handler_clearance": torch.tensor([[0.05], [0.5]], dtype=torch.float64),
-        "harness_tension": torch.tensor([[0.2], [0.0]], dtype=torch.float64)}, batch_size=[2])
-    out = HandlerReward(collision=-1.0, clearance=-2.0, margin=0.3, tension=-0.5)._step(td, next_td.clone())
-    np.testing.assert_allclose(out["reward"].numpy()[:, 0], [-1 - 2 * 0.25 - 0.5 * 0.2, 0.0], rtol=1e-6)
+        "harness_tension": torch.tensor([[0.2], [0.0]], dtype=torch.float64),
+        "near_miss": torch.tensor([[False], [True]])}, batch_size=[2])
+    out = HandlerReward(collision=-1.0, clearance=-2.0, margin=0.3, tension=-0.5, near_miss=-0.1)._step(
+        td, next_td.clone())
+    np.testing.assert_allclose(out["reward"].numpy()[:, 0], [-1 - 2 * 0.25 - 0.5 * 0.2, -0.1], rtol=1e-6)
     # the statistics through a real rollout: counts of the handler's events, team arrival only with the goal
     tenv = env.append_transform(stats)
     td = tenv.reset()

@@ -25,6 +25,8 @@ from guidedog.envs.transforms import (
 _HANDLER = HandlerConfig()  # the handler's defaults, the world's own
 HANDLER_EVENTS = ("handler_collision", "near_miss")
 END_ON_EVENTS = ("collision", *HANDLER_EVENTS)  # the bool events end_on may end a training episode at
+HANDLER_REWARD_KEYS = ("handler_collision_reward", "handler_clearance_reward", "handler_tension_reward",
+                       "handler_near_miss_reward")  # the weights of HandlerReward's terms (all 0: no transform)
 
 
 @dataclass
@@ -102,6 +104,8 @@ class NavigationConfig(RunConfig):
     handler_clearance_margin: float = option(0.3, "handler: the clearance (m) below which that reward applies",
                                              minimum=0)
     handler_tension_reward: float = option(0.0, "handler: reward per metre of harness stretch (0: off)")
+    handler_near_miss_reward: float = option(0.0, "handler: reward on each macro with a near miss (a pedestrian "
+                                                  "within near_miss_distance of the handler; 0: off)")
     end_on: tuple[str, ...] = option((), "training episodes also end (terminated, as a failure) at the first macro "
                                          "with any of these events: collision | handler_collision (handler on) | "
                                          "near_miss (handler on); evaluations play whole episodes. Empty: off",
@@ -123,8 +127,7 @@ class NavigationConfig(RunConfig):
             handler = self.handler_config()
         except ValueError as e:
             raise ConfigError(f"config key {e}") from None
-        weights = [f for f in ("handler_collision_reward", "handler_clearance_reward", "handler_tension_reward")
-                   if getattr(self, f)]
+        weights = [f for f in HANDLER_REWARD_KEYS if getattr(self, f)]
         if weights and not handler.on:
             raise ConfigError(f"config key {weights[0]!r} needs handler=on")
         self.end_on = tuple(self.end_on)  # each one of END_ON_EVENTS: checked with the other choices
@@ -158,11 +161,16 @@ def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | Non
     if grid is not None:
         transforms.append(grid)
     transforms.append(reward_transform(cfg, layout))
-    if cfg.handler and (cfg.handler_collision_reward or cfg.handler_clearance_reward or cfg.handler_tension_reward):
-        transforms.append(HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward,
-                                        cfg.handler_clearance_margin, cfg.handler_tension_reward))
+    if cfg.handler and any(getattr(cfg, key) for key in HANDLER_REWARD_KEYS):
+        transforms.append(handler_reward(cfg))
     transforms.append(EpisodeStatistics(handler=cfg.handler))
     return transforms
+
+
+def handler_reward(cfg: NavigationConfig) -> HandlerReward:
+    """The handler's reward terms with the config's weights (put after the dog's reward)."""
+    return HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward, cfg.handler_clearance_margin,
+                         cfg.handler_tension_reward, cfg.handler_near_miss_reward)
 
 
 def reward_transform(cfg: NavigationConfig, layout):
