@@ -97,18 +97,24 @@ def test_train_mazes_gives_each_sub_env_a_generated_training_maze():
     assert len({e.maze.name for e in env.sim.episode_layouts}) > 1
 
 
-def test_the_generalisation_recipe_trains_and_resumes_at_tiny_size(tmp_path, monkeypatch):
+@pytest.mark.parametrize("recipe, tiny_learner", [
+    ("ppo_generalise", ["minibatch_size=64"]),
+    ("dqn_generalise", ["learning_starts=64", "batch_size=32", "updates_per_batch=2", "replay_size=1000"]),
+])
+def test_the_generalisation_recipes_train_and_resume_at_tiny_size(tmp_path, monkeypatch, recipe, tiny_learner):
     import json
     import runpy
     import sys
 
+    path = str(Path(RECIPE).with_name(f"{recipe}.py"))
     run_dir = tmp_path / "gen"
-    tiny = ["train_mazes=3", "maze_pedestrians=1", "num_envs=4", "frames_per_batch=256", "minibatch_size=64",
+    tiny = ["train_mazes=3", "maze_pedestrians=1", "num_envs=4", "frames_per_batch=256", *tiny_learner,
             "eval_every=0", "eval_episodes=1", "time_limit=20", "media=false", "progress=false"]
-    monkeypatch.setattr(sys, "argv", ["ppo_generalise.py", *tiny, "total_frames=256", f"run_dir={run_dir}"])
-    runpy.run_path(RECIPE, run_name="__main__")
-    monkeypatch.setattr(sys, "argv", ["ppo_generalise.py", f"resume={run_dir}", "total_frames=512"])
-    runpy.run_path(RECIPE, run_name="__main__")
+    monkeypatch.setattr(sys, "argv", [f"{recipe}.py", *tiny, "total_frames=256", f"run_dir={run_dir}"])
+    runpy.run_path(path, run_name="__main__")
+    monkeypatch.setattr(sys, "argv", [f"{recipe}.py", f"resume={run_dir}", "total_frames=512"])
+    runpy.run_path(path, run_name="__main__")
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["body"] == "fast" and cfg["observation_mode"] == "route_hint" and cfg["train_mazes"] == 3
+    assert cfg["algorithm"] == recipe.split("_")[0] and cfg["arcs"] is True
     assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 512
