@@ -26,8 +26,8 @@ COMMANDS = ("train", "eval", "render", "study", "bench", "mazes")
 
 @dataclass
 class EvalConfig(Validated):
-    checkpoint: str = option("last", "last (the final policy: what counts) | best (best periodic evaluation)",
-                             choices=("last", "best"))
+    checkpoint: str = option("last", "last (the final policy: what counts) | best (best periodic evaluation) | "
+                                     "frames_<N> (a run with snapshots=true: its policy at N frames)")
     episodes: int = option(100, "greedy episodes from the fixed start", minimum=1)
     layout: str = option("", "built-in layout name or text-map file (default: the run's own), or a held-out set "
                              "(heldout_static, heldout_dynamic): one episode on each of its mazes, episodes of them")
@@ -43,7 +43,7 @@ class EvalConfig(Validated):
 @dataclass
 class RenderConfig(Validated):
     out: str = option("episode.mp4", "video file: .mp4 (imageio-ffmpeg) or .gif")
-    checkpoint: str = option("last", "last | best", choices=("last", "best"))
+    checkpoint: str = option("last", "last | best | frames_<N> (a snapshot)")
     layout: str = option("", "built-in layout name or text-map file (default: the run's own)")
     seed: int = option(-1, "env seed (-1: the run's seed + 20000)")
     size: int = option(320, "frame width and height in pixels", minimum=16)
@@ -79,12 +79,14 @@ def cmd_train(argv: list[str]) -> None:
 
 def cmd_eval(argv: list[str]) -> None:
     from guidedog.envs.mazes import HELDOUT_SETS
+    from guidedog.training.checkpoint import check_checkpoint_name
     from guidedog.training.evaluation import evaluate_run, evaluate_set
 
     if argv and argv[0] in ("-h", "--help"):
         _parse(EvalConfig(), argv)
     run_dir, rest = _run_dir(argv, "eval")
     cfg = _parse(EvalConfig(), rest)
+    check_checkpoint_name(cfg.checkpoint)
     handler = {"": None, "on": True, "off": False}[cfg.handler]
     if cfg.layout in HELDOUT_SETS:  # one episode on each of its mazes (episodes: how many mazes)
         r = evaluate_set(run_dir, cfg.layout, cfg.checkpoint, cfg.episodes, None if cfg.seed < 0 else cfg.seed,

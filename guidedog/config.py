@@ -104,6 +104,9 @@ class RunConfig(Validated):
     eval_every: int = option(50_000, "frames between greedy evaluations from the fixed start (0: only at the end)",
                              minimum=0)
     eval_episodes: int = option(10, "episodes per greedy evaluation", minimum=1)
+    snapshots: bool = option(False, "also keep the policy of every periodic evaluation, weights only, as "
+                                    "checkpoints/frames_<N>.pt: a learning curve on other mazes (guidedog eval "
+                                    "RUN checkpoint=frames_<N>) without peeking during training")
     time_limit: int = option(600, "macro-steps per episode before a timeout (evaluation always uses it)", minimum=1)
     train_time_limit: int = option(0, "macro-steps per training episode before a timeout (0: time_limit); "
                                       "shorter episodes mean more (curriculum) starts for the same frames",

@@ -70,8 +70,24 @@ def test_eval_of_a_run_on_a_layout_it_never_saw(q_run, capsys):
     result = json.loads((q_run / "eval" / "dynamic_last_s5.json").read_text())
     assert result["trained_on"] == "simple" and result["layout"] == "dynamic" and result["episodes"] == 3
     assert result["frames"] == 64 and result["steps"] <= 12
-    with pytest.raises(SystemExit, match="config key 'checkpoint': expected one of last | best"):
+    with pytest.raises(SystemExit, match="checkpoint must be 'last', 'best' or 'frames_<N>' .a snapshot., got 'first'"):
         main(["eval", str(q_run), "checkpoint=first"])
+
+
+def test_snapshots_keep_each_evaluated_policy_for_a_learning_curve_measured_later(tmp_path, capsys):
+    run = tmp_path / "snap"
+    train("ppo", total_frames=192, run_dir=str(run), snapshots=True, eval_every=64, body="fast", eval_body="fast",
+          frames_per_batch=64, minibatch_size=32, **TINY)
+    kept = sorted(p.name for p in (run / "checkpoints").glob("frames_*.pt"))
+    assert kept == ["frames_128.pt", "frames_192.pt", "frames_64.pt"]
+    main(["eval", str(run), "checkpoint=frames_128", "episodes=1", "layout=heldout_static"])
+    assert "frames_128 (128 frames)" in capsys.readouterr().out
+    assert (run / "eval" / "heldout_static_fast_frames_128_s20000.json").is_file()
+    with pytest.raises(SystemExit, match="frames_100"):  # no such snapshot: a one-line error that names it
+        main(["eval", str(run), "checkpoint=frames_100", "episodes=1"])
+    plain = tmp_path / "plain"  # off by default: last.pt and best.pt only
+    train("ppo", total_frames=64, run_dir=str(plain), eval_every=64, frames_per_batch=64, minibatch_size=32, **TINY)
+    assert not list((plain / "checkpoints").glob("frames_*.pt"))
 
 
 def test_render_writes_a_video(q_run, tmp_path):

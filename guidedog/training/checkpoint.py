@@ -10,6 +10,7 @@ tensordict). docs/reliability.md lists it all and what resume guarantees.
 from __future__ import annotations
 
 import os
+import re
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -48,6 +49,16 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
     except (OSError, RuntimeError) as e:  # a full disk, an unwritable folder (torch wraps some as RuntimeError)
         tmp.unlink(missing_ok=True)
         raise CheckpointError(f"cannot write checkpoint {str(path)!r} ({e}); the previous one is intact") from None
+
+
+SNAPSHOT = re.compile(r"frames_\d+")  # a periodic evaluation's policy, kept with snapshots=true
+
+
+def check_checkpoint_name(name: str) -> str:
+    """``last`` (the final policy), ``best`` (the best periodic evaluation) or ``frames_<N>`` (a snapshot)."""
+    if name not in ("last", "best") and not SNAPSHOT.fullmatch(name):
+        raise ValueError(f"checkpoint must be 'last', 'best' or 'frames_<N>' (a snapshot), got {name!r}")
+    return name
 
 
 def checkpoint_path(path: str | Path, name: str = "last") -> Path:

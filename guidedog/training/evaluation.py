@@ -15,7 +15,7 @@ from guidedog.algorithms import get_algorithm
 from guidedog.envs import resolve_layout
 from guidedog.logging import to_jsonable
 from guidedog.logging.records import HANDLER_STATS, shortest_route, team_success
-from guidedog.training.checkpoint import checkpoint_path, load_checkpoint
+from guidedog.training.checkpoint import check_checkpoint_name, checkpoint_path, load_checkpoint
 from guidedog.training.envs import EVAL_SEED_OFFSET, build_env, evaluation_body
 from guidedog.training.run_folder import RunFolder, RunFolderError
 
@@ -135,8 +135,7 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
     the handler (the run's own handler keys) in the world of a policy trained without one, its observation
     unchanged: how much the handler changes the task; ``False`` for a run trained with one is an error (its
     policy observes it)."""
-    if checkpoint not in ("last", "best"):
-        raise ValueError(f"checkpoint must be 'last' or 'best', got {checkpoint!r}")
+    check_checkpoint_name(checkpoint)
     algorithm, cfg = evaluated_config(run_dir, body)
     folder = RunFolder(run_dir)
     if handler and not getattr(cfg, "handler", False):

@@ -131,7 +131,7 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
         EvaluationHook(eval_env, parts.greedy, cfg.eval_episodes, cfg.eval_every, route_length,
                        folder.path / "evaluations.csv"),
         *user_hooks,
-        CheckpointHook(folder.path / "checkpoints"),
+        CheckpointHook(folder.path / "checkpoints", snapshots=cfg.snapshots),
         LoggerHook(make_logger(cfg.logger, folder.path, exp_name="metrics", config=to_dict(cfg))),
         SummaryHook(folder.path, info, layout, parts.greedy, cfg.time_limit, media_env),
     ]
