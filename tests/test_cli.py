@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import pytest
-from scripts import ROOT  # tests/scripts.py
+from scripts import ROOT, load_benchmark  # tests/scripts.py
 
 from guidedog.cli import main
 from guidedog.training import train
@@ -85,6 +85,14 @@ def test_snapshots_keep_each_evaluated_policy_for_a_learning_curve_measured_late
     assert (run / "eval" / "heldout_static_fast_frames_128_s20000.json").is_file()
     with pytest.raises(SystemExit, match="frames_100"):  # no such snapshot: a one-line error that names it
         main(["eval", str(run), "checkpoint=frames_100", "episodes=1"])
+    # the held-out figures from them: a curve over the snapshots and last.pt, and a grid of greedy paths
+    figures = load_benchmark("heldout_figures")
+    figures.main([str(run), "--set", "heldout_static", "--mazes", "2", "--body", "fast", "--curve",
+                  "--curve-mazes", "1", "--out", str(tmp_path / "fig")])
+    assert (tmp_path / "fig" / "heldout_trajectories.png").stat().st_size > 0
+    assert (tmp_path / "fig" / "heldout_curve.png").stat().st_size > 0
+    curve_lines = [line for line in capsys.readouterr().out.splitlines() if " frames: success " in line]
+    assert [line.split()[0] for line in curve_lines] == ["frames_64", "frames_128", "frames_192", "last"]
     plain = tmp_path / "plain"  # off by default: last.pt and best.pt only
     train("ppo", total_frames=64, run_dir=str(plain), eval_every=64, frames_per_batch=64, minibatch_size=32, **TINY)
     assert not list((plain / "checkpoints").glob("frames_*.pt"))

@@ -19,11 +19,12 @@ import matplotlib.pyplot as plt  # noqa: E402 - after choosing the headless back
 
 def greedy_episode(env, policy, time_limit: int, render: bool, size: int = 240, every: int = 2,
                    handler_path: list | None = None):
-    """One greedy episode on a 1-env batched ``env``: (xy path, RGB frames, final events). With the handler in the
-    world, its path is appended to ``handler_path`` (a list) if given; the frames show it and the harness."""
+    """One greedy episode on a 1-env batched ``env``: (xy path, RGB frames, final events and the count of macros
+    with a collision). With the handler in the world, its path is appended to ``handler_path`` (a list) if given;
+    the frames show it and the harness."""
     sim = env.base_env.sim
     renderer = mujoco.Renderer(sim.model, size, size) if render else None
-    frames, path = [], []
+    frames, path, collisions = [], [], 0
 
     def follow() -> None:
         if handler_path is not None and sim.handler_positions is not None:
@@ -45,6 +46,7 @@ def greedy_episode(env, policy, time_limit: int, render: bool, size: int = 240, 
             for step in range(1, time_limit + 1):
                 td = env.step(policy(td))
                 nxt = td["next"]
+                collisions += int(nxt["collision"].sum())
                 path.append(nxt["gps"][0].numpy().copy())
                 follow()
                 snap(step)
@@ -54,7 +56,7 @@ def greedy_episode(env, policy, time_limit: int, render: bool, size: int = 240, 
     finally:
         if renderer is not None:
             renderer.close()
-    events = {k: bool(nxt[k].any()) for k in ("reached_goal", "fell", "timed_out")}
+    events = {**{k: bool(nxt[k].any()) for k in ("reached_goal", "fell", "timed_out")}, "collisions": collisions}
     return np.array(path), frames, events
 
 
