@@ -33,22 +33,10 @@ from guidedog.envs import BASIC_MACROS, mazes  # noqa: E402
 METRICS = ("success_rate", "collision_free_success_rate", "spl", "collisions", "fell", "median_steps_to_goal")
 
 
-def written(run_dir: Path, layout: str, body: str, episodes: int) -> dict | None:
-    """What ``guidedog eval`` already wrote for this run's final policy on ``layout`` and ``body`` with ``episodes``
-    episodes and no handler (``<run_dir>/eval/<layout>[_fast]_last_s<seed>.json``), or None."""
-    tag = "_fast" if body == "fast" else ""
-    for path in sorted((run_dir / "eval").glob(f"{layout}{tag}_last_s*.json")):
-        result = json.loads(path.read_text())
-        if (result.get("layout"), result.get("body"), result.get("episodes"), result.get("handler")) == (
-                layout, body, episodes, False):
-            return {k: v for k, v in result.items() if k != "mazes"}
-    return None
-
-
 def evaluations(run_dir: Path, count: int, bodies: list[str], episodes: int = 100) -> dict[str, dict]:
     """Row name -> metrics of this run's final policy (cached in ``<run_dir>/eval/generalisation.json``; an
     evaluation ``guidedog eval`` already wrote is read, not run again)."""
-    from guidedog.training.evaluation import evaluate_run, evaluate_set
+    from guidedog.training.evaluation import evaluate_run, evaluate_set, written_evaluation
 
     cache = run_dir / "eval" / "generalisation.json"
     done = json.loads(cache.read_text()) if cache.is_file() else {}
@@ -56,12 +44,12 @@ def evaluations(run_dir: Path, count: int, bodies: list[str], episodes: int = 10
         for name in ("heldout_dynamic", "heldout_static"):
             key = f"{name} ({body})"
             if key not in done:
-                done[key] = written(run_dir, name, body, count) or {
+                done[key] = written_evaluation(run_dir, name, "last", body, count) or {
                     k: v for k, v in evaluate_set(run_dir, name, "last", count, body=body).items() if k != "mazes"}
         for layout in ("simple", "dynamic"):
             key = f"{layout} zero-shot ({body})"
             if key not in done:
-                done[key] = written(run_dir, layout, body, episodes) or evaluate_run(
+                done[key] = written_evaluation(run_dir, layout, "last", body, episodes) or evaluate_run(
                     run_dir, "last", episodes, layout, body=body)
         cache.parent.mkdir(exist_ok=True)
         cache.write_text(json.dumps(done, indent=2, default=float) + "\n")

@@ -7,8 +7,8 @@ held-out success against training frames from the snapshots a run kept (``snapsh
 ``--mazes``: the first N mazes of the set, one greedy episode each from its own start to its own goal (env seed
 20000 + k, as ``guidedog eval`` plays them), drawn in a grid: ``<out>/heldout_trajectories.png``. ``--curve``:
 every ``checkpoints/frames_<N>.pt`` and ``last.pt`` scored with ``guidedog eval``'s function on ``--curve-mazes``
-mazes of the set (success and collision-free success, printed and drawn against frames):
-``<out>/heldout_curve.png``. ``--out`` defaults to ``RUN/figures``.
+mazes of the set (success and collision-free success, printed and drawn against frames; an evaluation already
+written is read back): ``<out>/heldout_curve.png``. ``--out`` defaults to ``RUN/figures``.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from guidedog.envs import mazes  # noqa: E402
 from guidedog.envs.draw import draw_layout  # noqa: E402
-from guidedog.training.evaluation import evaluate_set, load_run  # noqa: E402
+from guidedog.training.evaluation import evaluate_set, load_run, written_evaluation  # noqa: E402
 from guidedog.training.media import greedy_episode, outcome  # noqa: E402
 
 
@@ -73,7 +73,7 @@ def curve(run: Path, set_name: str, count: int, body: str, out: Path) -> Path:
         raise SystemExit(f"error: {run} kept no snapshots (train it with snapshots=true)")
     points = []
     for name in [*names, "last"]:
-        r = evaluate_set(run, set_name, name, count, body=body)
+        r = written_evaluation(run, set_name, name, body, count) or evaluate_set(run, set_name, name, count, body=body)
         points.append((r["frames"], r["success_rate"], r["collision_free_success_rate"], r["collisions"]))
         print(f"{name:>16} {r['frames']:>9} frames: success {r['success_rate']:.0%}, "
               f"collision-free {r['collision_free_success_rate']:.0%}, {r['collisions']:.1f} collisions/ep",

@@ -93,6 +93,12 @@ def test_snapshots_keep_each_evaluated_policy_for_a_learning_curve_measured_late
     assert (tmp_path / "fig" / "heldout_curve.png").stat().st_size > 0
     curve_lines = [line for line in capsys.readouterr().out.splitlines() if " frames: success " in line]
     assert [line.split()[0] for line in curve_lines] == ["frames_64", "frames_128", "frames_192", "last"]
+    # what was written is read back (matching set, checkpoint, body and episodes), not measured again
+    from guidedog.training.evaluation import written_evaluation
+
+    assert written_evaluation(run, "heldout_static", "frames_128", "fast", 1)["frames"] == 128
+    assert written_evaluation(run, "heldout_static", "frames_128", "fast", 2) is None
+    assert written_evaluation(run, "heldout_static", "frames_128", "quadruped", 1) is None
     plain = tmp_path / "plain"  # off by default: last.pt and best.pt only
     train("ppo", total_frames=64, run_dir=str(plain), eval_every=64, frames_per_batch=64, minibatch_size=32, **TINY)
     assert not list((plain / "checkpoints").glob("frames_*.pt"))

@@ -211,6 +211,19 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
     return result
 
 
+def written_evaluation(run_dir: str | Path, layout: str, checkpoint: str, body: str, episodes: int) -> dict | None:
+    """What an evaluation of ``checkpoint`` on ``layout`` (a map or a held-out set) with ``episodes`` episodes on
+    ``body``, without a handler, already wrote into ``<run_dir>/eval/`` (any env seed), without its per-maze rows;
+    None if none did. Lets a benchmark read back what ``guidedog eval`` measured instead of measuring it again."""
+    tag = "" if body == "quadruped" else f"_{body}"
+    for path in sorted((Path(run_dir) / "eval").glob(f"{layout}{tag}_{checkpoint}_s*.json")):
+        result = json.loads(path.read_text())
+        if (result.get("layout"), result.get("body"), result.get("episodes"), result.get("handler")) == (
+                layout, body, episodes, False):
+            return {k: v for k, v in result.items() if k != "mazes"}
+    return None
+
+
 def default_seed(cfg) -> int:
     """The env seed an evaluation of ``cfg``'s run uses unless told: streams no training or periodic evaluation
     used."""
