@@ -215,8 +215,7 @@ def written_evaluation(run_dir: str | Path, layout: str, checkpoint: str, body: 
     """What an evaluation of ``checkpoint`` on ``layout`` (a map or a held-out set) with ``episodes`` episodes on
     ``body``, without a handler, already wrote into ``<run_dir>/eval/`` (any env seed), without its per-maze rows;
     None if none did. Lets a benchmark read back what ``guidedog eval`` measured instead of measuring it again."""
-    tag = "" if body == "quadruped" else f"_{body}"
-    for path in sorted((Path(run_dir) / "eval").glob(f"{layout}{tag}_{checkpoint}_s*.json")):
+    for path in sorted((Path(run_dir) / "eval").glob(f"{layout}{_file_tag(body, False)}_{checkpoint}_s*.json")):
         result = json.loads(path.read_text())
         if (result.get("layout"), result.get("body"), result.get("episodes"), result.get("handler")) == (
                 layout, body, episodes, False):
@@ -234,5 +233,10 @@ def evaluation_json(run_dir: str | Path, cfg, layout_name: str, checkpoint: str,
     """Where an evaluation of ``checkpoint`` on ``layout_name`` with env seed ``seed`` is written:
     ``<run_dir>/eval/<layout>[_fast][_handler]_<checkpoint>_s<seed>.json``, the tags naming what ``cfg``
     (as :func:`evaluated_config` gives it) put in the world beyond the layout."""
-    tag = ("" if cfg.body == "quadruped" else f"_{cfg.body}") + ("_handler" if getattr(cfg, "handler", False) else "")
+    tag = _file_tag(cfg.body, getattr(cfg, "handler", False))
     return Path(run_dir) / "eval" / f"{layout_name}{tag}_{checkpoint}_s{seed}.json"
+
+
+def _file_tag(body: str, handler: bool) -> str:
+    """What an evaluation file's name says beyond the layout: ``_fast`` (not the quadruped), ``_handler``."""
+    return ("" if body == "quadruped" else f"_{body}") + ("_handler" if handler else "")
