@@ -79,14 +79,12 @@ def cmd_train(argv: list[str]) -> None:
 
 def cmd_eval(argv: list[str]) -> None:
     from guidedog.envs.mazes import HELDOUT_SETS
-    from guidedog.training.checkpoint import check_checkpoint_name
     from guidedog.training.evaluation import evaluate_run, evaluate_set
 
     if argv and argv[0] in ("-h", "--help"):
         _parse(EvalConfig(), argv)
     run_dir, rest = _run_dir(argv, "eval")
     cfg = _parse(EvalConfig(), rest)
-    check_checkpoint_name(cfg.checkpoint)
     handler = {"": None, "on": True, "off": False}[cfg.handler]
     if cfg.layout in HELDOUT_SETS:  # one episode on each of its mazes (episodes: how many mazes)
         r = evaluate_set(run_dir, cfg.layout, cfg.checkpoint, cfg.episodes, None if cfg.seed < 0 else cfg.seed,
