@@ -87,14 +87,15 @@ def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray
     yaw) for every macro."""
     rng = np.random.default_rng(0)
     rows = []
+    count = len(world_macros())
+    share = [0.35, 0.15, 0.15, 0.05, 0.15, 0.15] if WORLD.get("arcs") else [0.55, 0.2, 0.2, 0.05]
     for k, maze in enumerate(mazes_):
         sim = ge.BatchedSimulator(maze, num_envs=sims, seed=k, body=body, time_limit=macros + 1,
                                   reset=ge.ResetDistribution(mode="band", probability=1.0), **WORLD)
         obs = sim.reset()
         previous, touching = np.full(sims, int(Macro.WAIT)), np.zeros(sims, dtype=bool)
         for _ in range(macros):
-            share = [0.35, 0.15, 0.15, 0.05, 0.15, 0.15] if WORLD.get("arcs") else [0.55, 0.2, 0.2, 0.05]
-            actions = rng.choice(len(world_macros()), size=sims, p=share)
+            actions = rng.choice(count, size=sims, p=share)
             before, obs = obs, sim.step(actions)
             rows.append(np.column_stack([previous, actions, touching, move_between(before, obs)]))
             previous, touching = actions, obs["collision"][:, 0].copy()
