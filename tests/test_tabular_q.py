@@ -235,3 +235,49 @@ def test_average_frames_makes_the_greedy_policy_read_the_average_and_only_for_q(
     env.close()
     with pytest.raises(ConfigError, match="average_frames"):
         apply_overrides(get_algorithm("hybrid_q").config_cls(), ["average_frames=1000"])
+
+
+def test_consistent_operator_values_a_self_loop_by_itself():
+    # State 0: action 0 (WAIT) stays, reward -1; leaving is worth 5 in the table. Plain Q-learning values WAIT at
+    # -1 + gamma * 5 (it borrows the value of leaving); the consistent operator at -1 / (1 - gamma).
+    gamma = 0.5
+    plain = QTable(2, 2).init_from(torch.tensor([[0.0, 5.0], [0.0, 0.0]]))
+    consistent = QTable(2, 2).init_from(torch.tensor([[0.0, 5.0], [0.0, 0.0]]))
+    plain_loss = TabularQLoss(plain, gamma=gamma, alpha=1.0)
+    consistent_loss = TabularQLoss(consistent, gamma=gamma, alpha=1.0, consistent=True)
+    for _ in range(60):
+        plain_loss(transition(0, 0, reward=-1.0, next_state=0))
+        consistent_loss(transition(0, 0, reward=-1.0, next_state=0))
+    assert plain.table[0, 0] == pytest.approx(-1.0 + gamma * 5.0)
+    assert consistent.table[0, 0] == pytest.approx(-1.0 / (1.0 - gamma))
+    consistent_loss(transition(0, 0, reward=-1.0, next_state=1))  # leaving the state: the usual max bootstrap
+    assert consistent.table[0, 0] == pytest.approx(-1.0)
+
+
+def test_advantage_learning_keeps_the_greedy_policy_and_widens_the_gap():
+    # On the chain, from random behaviour: the same argmax as Q*, and every gap 1 / (1 - beta) times Q*'s.
+    gamma, beta = 0.8, 0.5
+    env = ChainEnv(num_envs=8, seed=1)
+    q = QTable(GOAL + 1, 2)
+    loss = TabularQLoss(q, gamma=gamma, alpha=0.3, action_gap=beta)
+    for _ in range(80):
+        loss(env.rollout(16, break_when_any_done=False))
+    star = q_star(gamma)
+    live = slice(0, GOAL)  # the goal state is terminal: never updated
+    assert torch.equal(q.table[live].argmax(-1), star[live].argmax(-1))
+    gap = q.table[live].max(-1).values - q.table[live].min(-1).values
+    star_gap = star[live].max(-1).values - star[live].min(-1).values
+    assert torch.allclose(gap, star_gap / (1.0 - beta), atol=2e-2), (gap, star_gap)
+    with pytest.raises(ValueError, match="action_gap"):
+        TabularQLoss(q, action_gap=1.0)
+
+
+def test_q_config_refuses_the_consistent_operator_on_n_step_transitions():
+    from guidedog.algorithms.q import QConfig
+    from guidedog.config import ConfigError, apply_overrides
+
+    assert apply_overrides(QConfig(), ["consistent=true", "action_gap=0.9"]).consistent
+    with pytest.raises(ConfigError, match="consistent"):
+        apply_overrides(QConfig(), ["consistent=true", "n_steps=3"])
+    with pytest.raises(ConfigError, match="action_gap"):
+        apply_overrides(QConfig(), ["action_gap=1"])

@@ -12,7 +12,7 @@ from guidedog.algorithms.common import NavigationConfig, check_epsilon, env_tran
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.collectors.n_step import NStepTransitions
-from guidedog.config import option
+from guidedog.config import ConfigError, option
 from guidedog.envs.transforms import GridDiscretisation
 from guidedog.modules import QTable, QTableAverage
 from guidedog.objectives import TabularQLoss
@@ -44,6 +44,12 @@ class QConfig(NavigationConfig):
     average_frames: int = option(0, "the greedy policy (evaluations, last.pt, guidedog eval) acts on an exponential "
                                     "average of the table over about this many frames (Polyak-Ruppert averaging; "
                                     "exploration acts on the live table); 0: on the table itself", minimum=0)
+    consistent: bool = option(False, "the consistent Bellman operator (Bellemare et al. 2016): a transition that "
+                                     "stays in its grid state bootstraps from the same action, not the state's "
+                                     "best, so a WAIT or a push into a wall is worth repeating itself")
+    action_gap: float = option(0.0, "advantage learning (Bellemare et al. 2016): the TD target is lowered by this "
+                                    "times the action's gap to the state's best, widening gaps by 1 / (1 - it) so "
+                                    "table noise flips the greedy action less; 0: off", minimum=0, maximum=0.99)
     eps_init: float = option(1.0, "epsilon-greedy epsilon at frame 0", minimum=0, maximum=1)
     eps_end: float = option(0.05, "epsilon after eps_frames", minimum=0, maximum=1)
     eps_frames: int = option(100_000, "frames over which epsilon anneals linearly")
@@ -64,6 +70,9 @@ class QConfig(NavigationConfig):
     def __post_init__(self):
         super().__post_init__()
         check_epsilon(self)
+        if self.consistent and self.n_steps > 1:
+            raise ConfigError("config key 'consistent': the consistent operator compares s' with s, which an n-step "
+                              "transition does not (use n_steps=1)")
 
 
 def grid_state(cfg: QConfig, layout) -> GridDiscretisation:
@@ -100,7 +109,7 @@ def build(cfg: QConfig, env) -> OffPolicyParts:
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
     loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps,
-                        average_rate=average_rate(cfg))
+                        average_rate=average_rate(cfg), consistent=cfg.consistent, action_gap=cfg.action_gap)
     n_step = NStepTransitions(cfg.n_steps, cfg.gamma) if cfg.n_steps > 1 else None
 
     def schedules(frames: int) -> dict:

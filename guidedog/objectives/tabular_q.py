@@ -79,6 +79,17 @@ class TabularQLoss(LossModule):
     ``average_rate > 0`` (the table made with ``average=True``) moves the table's ``average`` buffer that far
     towards the table after every update: an exponential average of its iterates, for a greedy policy that holds
     (:class:`~guidedog.modules.QTableAverage`).
+
+    Two operators of Bellemare et al. (2016, "Increasing the action gap: new operators for reinforcement
+    learning") that keep the greedy policy of Q* but widen the gap between the best action's value and the
+    others', so that the estimation noise of a table over aliased grid cells flips the argmax less often:
+
+    - ``consistent=True``, the consistent Bellman operator: a transition that stays in its state (``s' == s``: a
+      WAIT, a step into a wall, a move too short to leave the cell) bootstraps from ``Q(s, a)`` itself, not from
+      ``max_a' Q(s, a')``, so an action that keeps the dog where it is is worth what repeating it is worth
+      (``r / (1 - gamma)`` for a pure self-loop) and never borrows the value of leaving;
+    - ``action_gap=beta`` (in ``[0, 1)``), advantage learning: the target is lowered by ``beta * (max_b Q(s, b) -
+      Q(s, a))``, which multiplies every action gap by ``1 / (1 - beta)`` at the fixed point.
     """
 
     @dataclass
@@ -98,8 +109,11 @@ class TabularQLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, qtable: QTable, gamma: float = 0.99, alpha: float = 0.1, duplicates: str = "sequential",
-                 visit_steps: bool = False, average_rate: float = 0.0):
+                 visit_steps: bool = False, average_rate: float = 0.0, consistent: bool = False,
+                 action_gap: float = 0.0):
         super().__init__()
+        if not 0.0 <= action_gap < 1.0:
+            raise ValueError(f"action_gap must be in [0, 1), got {action_gap}")
         if duplicates not in DUPLICATES:
             raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
         if visit_steps and qtable.visits is None:
@@ -109,6 +123,8 @@ class TabularQLoss(LossModule):
         if average_rate and qtable.average is None:
             raise ValueError("average_rate needs a table that keeps an average: QTable(..., average=True)")
         self.visit_steps = visit_steps
+        self.consistent = consistent
+        self.action_gap = action_gap
         self.average_rate = average_rate
         self.qtable = qtable
         self.gamma = gamma
@@ -156,9 +172,17 @@ class TabularQLoss(LossModule):
 
         discount = (self._flat(tensordict, k.discount).to(table.dtype) if k.discount in tensordict.keys(True)
                     else self.gamma)
-        bootstrap = table[next_state].max(-1).values
+        next_values = table[next_state]
+        bootstrap = next_values.max(-1).values
+        if self.consistent:  # a transition that stays in its state bootstraps from the same action
+            stayed = next_values.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+            bootstrap = torch.where(next_state == state, stayed, bootstrap)
         target = reward + discount * (1.0 - terminated) * bootstrap
-        delta = target - table[state, action]
+        current = table[state]
+        taken = current.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        if self.action_gap:
+            target = target - self.action_gap * (current.max(-1).values - taken)
+        delta = target - taken
 
         table_step(table, state, action, delta, self.alpha, self.duplicates,
                    self.qtable.visits if self.visit_steps else None)
