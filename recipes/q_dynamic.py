@@ -15,6 +15,7 @@ from torchrl.modules import EGreedyModule, QValueModule
 from guidedog.algorithms.common import linear, reward_transform
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.q import QConfig, average_rate, grid_state
+from guidedog.collectors.n_step import NStepTransitions
 from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
@@ -53,9 +54,11 @@ def main(argv):
                                 annealing_num_steps=max(cfg.eps_frames, 1))
 
         # the TD update Q += alpha (r + gamma max Q' - Q), with the step size annealed over alpha_frames
-        # (visit_steps: and at least 1 / (n + 1) for an entry's (n + 1)-th update)
+        # (visit_steps: and at least 1 / (n + 1) for an entry's (n + 1)-th update; consistent, action_gap: the
+        # action-gap operators of Bellemare et al. 2016)
         loss = TabularQLoss(table, gamma=cfg.gamma, alpha=cfg.alpha, visit_steps=cfg.visit_steps,
-                            average_rate=average_rate(cfg))
+                            average_rate=average_rate(cfg), consistent=cfg.consistent, action_gap=cfg.action_gap)
+        n_step = NStepTransitions(cfg.n_steps, cfg.gamma) if cfg.n_steps > 1 else None  # n-step TD targets
 
         def schedules(frames):
             loss.alpha = linear(cfg.alpha, cfg.alpha_end, frames, cfg.alpha_frames)
@@ -66,7 +69,8 @@ def main(argv):
             policy=TensorDictSequential(acting, explore), greedy=greedy, loss=loss,
             modules={"qtable": table, "explore": explore}, frames_per_batch=cfg.num_envs, exploration=explore,
             replay_size=cfg.replay_size, batch_size=cfg.batch_size, updates_per_batch=cfg.updates_per_batch,
-            online_update=True, replay_keys=list(loss.in_keys), schedules=schedules)
+            online_update=True, replay_keys=list(loss.in_keys) + ([loss.tensor_keys.discount] if n_step else []),
+            schedules=schedules, n_step=n_step)
 
         # the library's trainer: collector, curriculum, records, progress, evaluation, checkpoints, logger, summary
         with folder:

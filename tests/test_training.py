@@ -29,13 +29,16 @@ def rows(path):
 PER_ALGO["hybrid_q"] = PER_ALGO["q"]
 
 
-@pytest.mark.parametrize("name", ["q_dynamic", "dqn_dynamic", "ppo_dynamic", "hybrid_q_dynamic"])
-def test_recipe_composes_the_same_run_as_train(name, tmp_path):
+@pytest.mark.parametrize("name, extra", [("q_dynamic", ()), ("q_dynamic", ("consistent=true", "action_gap=0.5")),
+                                         ("q_dynamic", ("n_steps=2",)), ("dqn_dynamic", ()), ("ppo_dynamic", ()),
+                                         ("hybrid_q_dynamic", ())])
+def test_recipe_composes_the_same_run_as_train(name, extra, tmp_path):
     """Each recipe spells out the composition (world, transforms, modules, loss, trainer): it must be the run
-    the registered algorithm trains, bit for bit, or the two have drifted apart."""
+    the registered algorithm trains, bit for bit, or the two have drifted apart (also with the options a recipe
+    passes on to its parts: tabular Q's operators and n-step targets)."""
     recipe = load_recipe(name)
     algo = name.removesuffix("_dynamic")
-    args = [*TINY, *PER_ALGO[algo], "curriculum_start=0.9", "curriculum_end=0.5", "curriculum_frames=100"]
+    args = [*TINY, *PER_ALGO[algo], "curriculum_start=0.9", "curriculum_end=0.5", "curriculum_frames=100", *extra]
     trainer = recipe.main([*args, f"run_dir={tmp_path / 'recipe'}"])
     summary = train_from_cli(get_algorithm(algo).default_config(layout="dynamic"),
                              [*args, f"run_dir={tmp_path / 'train'}"])
@@ -48,6 +51,12 @@ def test_recipe_composes_the_same_run_as_train(name, tmp_path):
     recipe_rows, train_rows = rows(tmp_path / "recipe" / "episodes.csv"), rows(tmp_path / "train" / "episodes.csv")
     assert recipe_rows and recipe_rows == train_rows
     assert float(recipe_rows[0]["start_distance"]) != float(recipe_rows[-1]["start_distance"])  # curriculum on
+    learnt = [load_checkpoint(tmp_path / run)["modules"] for run in ("recipe", "train")]  # the same updates too
+    assert learnt[0].keys() == learnt[1].keys()
+    for module in learnt[0]:
+        for key, value in learnt[0][module].items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, learnt[1][module][key]), (module, key)
 
 
 def test_run_writes_media(tmp_path):
