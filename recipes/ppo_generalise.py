@@ -23,9 +23,13 @@ from guidedog.training import config_from_cli, train
 DEFAULTS = dict(
     algorithm="ppo", layout="dynamic", body="fast", observation_mode="route_hint",
     train_mazes=1000, maze_pedestrians=2, pedestrian_avoidance="sidestep", goal="random", min_goal_distance=3.0,
-    collision_reward=-0.2, num_envs=256,
+    num_envs=256,
     arcs=True,  # the dog steers while it walks: held-out 81/39 -> 86-87/49-50 on the quadruped (docs/generalisation.md)
-    frames_per_batch=8192, minibatch_size=2048, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
+    # DQN's reward (progress 2 a metre, 0.1 a macro, a collision 0.5) and a learner the size of DQN's: a 256 x 256
+    # trunk, 8 epochs of 1024-frame minibatches (64 gradient steps a batch, not 16). Held-out, seed 0, quadruped:
+    # 87/50 -> 100/84 (docs/generalisation.md)
+    progress_scale=2.0, step_cost=0.1, collision_reward=-0.5, shared=(256, 256), epochs=8, minibatch_size=1024,
+    frames_per_batch=8192, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
     lr_end=0.0,  # measured so (docs/generalisation.md); ppo's default now ends at 1e-4
     end_on=(),  # and without ppo's end-at-a-collision default
 )
