@@ -270,13 +270,18 @@ def test_advantage_learning_keeps_the_greedy_policy_and_widens_the_gap():
     assert torch.allclose(gap, star_gap / (1.0 - beta), atol=2e-2), (gap, star_gap)
     with pytest.raises(ValueError, match="action_gap"):
         TabularQLoss(q, action_gap=1.0)
+    with pytest.raises(ValueError, match="together"):
+        TabularQLoss(q, consistent=True, action_gap=beta)
 
 
 def test_q_config_refuses_the_consistent_operator_on_n_step_transitions():
     from guidedog.algorithms.q import QConfig
     from guidedog.config import ConfigError, apply_overrides
 
-    assert apply_overrides(QConfig(), ["consistent=true", "action_gap=0.9"]).consistent
+    assert apply_overrides(QConfig(), ["consistent=true"]).consistent
+    assert apply_overrides(QConfig(), ["action_gap=0.9"]).action_gap == 0.9
+    with pytest.raises(ConfigError, match="action_gap"):  # together they diverge
+        apply_overrides(QConfig(), ["consistent=true", "action_gap=0.5"])
     with pytest.raises(ConfigError, match="consistent"):
         apply_overrides(QConfig(), ["consistent=true", "n_steps=3"])
     with pytest.raises(ConfigError, match="action_gap"):

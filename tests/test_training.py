@@ -29,8 +29,9 @@ def rows(path):
 PER_ALGO["hybrid_q"] = PER_ALGO["q"]
 
 
-@pytest.mark.parametrize("name, extra", [("q_dynamic", ()), ("q_dynamic", ("consistent=true", "action_gap=0.5")),
-                                         ("q_dynamic", ("n_steps=2",)), ("dqn_dynamic", ()), ("ppo_dynamic", ()),
+@pytest.mark.parametrize("name, extra", [("q_dynamic", ()), ("q_dynamic", ("consistent=true",)),
+                                         ("q_dynamic", ("action_gap=0.5",)), ("q_dynamic", ("n_steps=2",)),
+                                         ("dqn_dynamic", ()), ("ppo_dynamic", ()),
                                          ("hybrid_q_dynamic", ())])
 def test_recipe_composes_the_same_run_as_train(name, extra, tmp_path):
     """Each recipe spells out the composition (world, transforms, modules, loss, trainer): it must be the run

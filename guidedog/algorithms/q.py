@@ -70,6 +70,9 @@ class QConfig(NavigationConfig):
     def __post_init__(self):
         super().__post_init__()
         check_epsilon(self)
+        if self.consistent and self.action_gap:
+            raise ConfigError("config key 'action_gap': with consistent=true the table diverges (a self-loop's "
+                              "target grows faster than the entry); use one of the two")
         if self.consistent and self.n_steps > 1:
             raise ConfigError("config key 'consistent': the consistent operator compares s' with s, which an n-step "
                               "transition does not (use n_steps=1)")

@@ -90,6 +90,9 @@ class TabularQLoss(LossModule):
       (``r / (1 - gamma)`` for a pure self-loop) and never borrows the value of leaving;
     - ``action_gap=beta`` (in ``[0, 1)``), advantage learning: the target is lowered by ``beta * (max_b Q(s, b) -
       Q(s, a))``, which multiplies every action gap by ``1 / (1 - beta)`` at the fixed point.
+
+    Not both: on a self-loop the two together give a target of ``r - beta V(s) + (gamma + beta) Q(s, a)``, whose
+    coefficient on ``Q(s, a)`` exceeds 1 and the table diverges (measured: NaN within 10k frames on `simple`).
     """
 
     @dataclass
@@ -114,6 +117,9 @@ class TabularQLoss(LossModule):
         super().__init__()
         if not 0.0 <= action_gap < 1.0:
             raise ValueError(f"action_gap must be in [0, 1), got {action_gap}")
+        if consistent and action_gap:
+            raise ValueError("consistent and action_gap together do not converge: a self-loop's target then holds "
+                             "(gamma + action_gap) * Q(s, a), more than Q(s, a) itself; use one of them")
         if duplicates not in DUPLICATES:
             raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
         if visit_steps and qtable.visits is None:
