@@ -184,10 +184,9 @@ class TabularQLoss(LossModule):
             stayed = next_values.gather(-1, action.unsqueeze(-1)).squeeze(-1)
             bootstrap = torch.where(next_state == state, stayed, bootstrap)
         target = reward + discount * (1.0 - terminated) * bootstrap
-        current = table[state]
-        taken = current.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        if self.action_gap:
-            target = target - self.action_gap * (current.max(-1).values - taken)
+        taken = table[state, action]
+        if self.action_gap:  # the state's whole row only when the gap to its best is needed
+            target = target - self.action_gap * (table[state].max(-1).values - taken)
         delta = target - taken
 
         table_step(table, state, action, delta, self.alpha, self.duplicates,
