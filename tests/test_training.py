@@ -29,6 +29,16 @@ def rows(path):
 PER_ALGO["hybrid_q"] = PER_ALGO["q"]
 
 
+def assert_same_modules(run_a, run_b):
+    """The two runs' last checkpoints hold the same modules, every tensor bit for bit."""
+    a, b = (load_checkpoint(run)["modules"] for run in (run_a, run_b))
+    assert a.keys() == b.keys()
+    for module, weights in a.items():
+        for key, value in weights.items():
+            if torch.is_tensor(value):
+                assert torch.equal(value, b[module][key]), (module, key)
+
+
 @pytest.mark.parametrize("name, extra", [("q_dynamic", ()), ("q_dynamic", ("consistent=true",)),
                                          ("q_dynamic", ("action_gap=0.5",)), ("q_dynamic", ("n_steps=2",)),
                                          ("dqn_dynamic", ()), ("ppo_dynamic", ()),
@@ -52,12 +62,7 @@ def test_recipe_composes_the_same_run_as_train(name, extra, tmp_path):
     recipe_rows, train_rows = rows(tmp_path / "recipe" / "episodes.csv"), rows(tmp_path / "train" / "episodes.csv")
     assert recipe_rows and recipe_rows == train_rows
     assert float(recipe_rows[0]["start_distance"]) != float(recipe_rows[-1]["start_distance"])  # curriculum on
-    learnt = [load_checkpoint(tmp_path / run)["modules"] for run in ("recipe", "train")]  # the same updates too
-    assert learnt[0].keys() == learnt[1].keys()
-    for module in learnt[0]:
-        for key, value in learnt[0][module].items():
-            if isinstance(value, torch.Tensor):
-                assert torch.equal(value, learnt[1][module][key]), (module, key)
+    assert_same_modules(tmp_path / "recipe", tmp_path / "train")  # the same updates too
 
 
 def test_run_writes_media(tmp_path):
@@ -326,11 +331,7 @@ def test_a_run_stopped_halfway_and_resumed_equals_the_unbroken_run(algo, tmp_pat
         drop = {"wall_seconds"}
         assert [{k: v for k, v in r.items() if k not in drop} for r in whole] == \
                [{k: v for k, v in r.items() if k not in drop} for r in split], name
-    whole, split = load_checkpoint(tmp_path / "whole"), load_checkpoint(tmp_path / "split")
-    for module, weights in whole["modules"].items():
-        for key, value in weights.items():
-            if torch.is_tensor(value):
-                assert torch.equal(value, split["modules"][module][key]), (module, key)
+    assert_same_modules(tmp_path / "whole", tmp_path / "split")
 
 
 def test_world_options_of_the_config_reach_the_training_and_evaluation_envs(tmp_path):
