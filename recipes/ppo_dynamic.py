@@ -20,7 +20,7 @@ from guidedog.config import ConfigError
 from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
 from guidedog.errors import one_line_errors
-from guidedog.modules import make_actor_critic
+from guidedog.modules import make_actor_critic, trunk_and_heads
 from guidedog.training import assemble, config_from_cli, open_folder
 from guidedog.training.envs import uses_curriculum, world_options
 
@@ -51,9 +51,10 @@ def main(argv):
 
         # TorchRL's GAE and clipped PPO loss; Adam with the learning rate decaying linearly to lr_end
         advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
-        loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
+        trunk, actor_head, critic_head = trunk_and_heads(model)  # the loss holds the heads; the trunk runs first
+        loss = ClipPPOLoss(actor_head, critic_head, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
                            critic_coeff=cfg.critic_coef, normalize_advantage=cfg.normalize_advantage)
-        optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+        optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
         def schedules(frames):
             for group in optimizer.param_groups:
@@ -63,7 +64,8 @@ def main(argv):
         parts = OnPolicyParts(policy=actor, greedy=actor, loss=loss, advantage=advantage,
                               modules={"actor_critic": model}, optimizer=optimizer,
                               frames_per_batch=cfg.frames_per_batch, epochs=cfg.epochs,
-                              minibatch_size=cfg.minibatch_size, grad_clip=cfg.max_grad_norm, schedules=schedules)
+                              minibatch_size=cfg.minibatch_size, grad_clip=cfg.max_grad_norm, schedules=schedules,
+                              trunk=trunk)
 
         # the library's trainer: the collector, and hooks for the curriculum, records, progress bar, greedy
         # evaluation, checkpoints, the logger (csv | tensorboard | wandb) and the summary (plots, GIF)

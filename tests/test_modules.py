@@ -13,7 +13,8 @@ from torchrl.objectives.value import GAE
 
 from guidedog.algorithms import get_algorithm
 from guidedog.envs import BASIC_MACROS, make_env, resolve_layout
-from guidedog.modules import QTable, count_parameters, make_actor_critic, make_q_network
+from guidedog.modules import QTable, count_parameters, make_actor_critic, make_q_network, trunk_and_heads
+from guidedog.training.updaters import OnPolicyUpdater
 
 OBS = 50
 
@@ -179,6 +180,55 @@ def test_clip_ppo_and_gae_backward(env):
     assert all(torch.isfinite(out[k]) for k in ("loss_objective", "loss_critic", "loss_entropy"))
     total.backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in ac.parameters())
+
+
+def _gradients(loss, batch, params, trunk=None) -> list[torch.Tensor]:
+    for p in params:
+        p.grad = None
+    batch = batch.clone()
+    if trunk is not None:
+        batch = trunk(batch)
+    out = loss(batch)
+    (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+    return [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]
+
+
+def test_the_trunk_run_once_takes_the_two_pass_losss_gradients(env):
+    """ClipPPOLoss on the heads, the trunk run on the minibatch first: every parameter's gradient is the one of
+    the loss on the whole actor and critic (which runs the trunk twice). Without the trunk run first, the heads
+    read the collected (gradient-free) "hidden" and the trunk would learn nothing."""
+    torch.manual_seed(0)
+    ac = make_actor_critic(env, shared=(32, 32), actor_hidden=(16,), critic_hidden=(16,))
+    with torch.no_grad():
+        batch = env.rollout(8, ac.get_policy_operator(), break_when_any_done=False).reshape(-1)
+        GAE(gamma=0.99, lmbda=0.95, value_network=ac.get_value_operator())(batch)
+    params = list(ac.parameters())
+    trunk, actor_head, critic_head = trunk_and_heads(ac)
+    two_pass = _gradients(ClipPPOLoss(ac.get_policy_operator(), ac.get_value_operator(), entropy_coeff=0.01),
+                          batch, params)
+    heads = ClipPPOLoss(actor_head, critic_head, entropy_coeff=0.01)
+    once = _gradients(heads, batch, params, trunk)
+    for a, b in zip(two_pass, once, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    trunk_params = list(trunk.parameters())
+    assert all(g.abs().sum() > 0 for g, p in zip(once, params, strict=True) if any(p is q for q in trunk_params))
+    stale = _gradients(heads, batch, params)  # the trunk not run: its parameters get no gradient
+    assert all(g.abs().sum() == 0 for g, p in zip(stale, params, strict=True) if any(p is q for q in trunk_params))
+
+
+def test_ppos_update_moves_the_shared_trunk(env):
+    """The library's PPO hands the trunk to the updater and every parameter to Adam: one update moves them all."""
+    torch.manual_seed(0)
+    algorithm = get_algorithm("ppo")
+    parts = algorithm.build(algorithm.config_cls(shared=(32,), minibatch_size=8, epochs=1), env)
+    loss_params = list(parts.loss.parameters())
+    assert parts.trunk is not None and not any(p is q for p in parts.trunk.parameters() for q in loss_params)
+    model = parts.modules["actor_critic"]
+    with torch.no_grad():
+        batch = env.rollout(8, parts.policy, break_when_any_done=False)
+    before = [p.detach().clone() for p in model.parameters()]
+    OnPolicyUpdater(parts).update(batch, batch.numel())
+    assert all(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
 
 
 def test_dqn_loss_backward(env):

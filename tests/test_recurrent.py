@@ -6,6 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import recurrent_mode, set_recurrent_mode
+from torchrl.objectives import ClipPPOLoss
 
 from guidedog.algorithms import get_algorithm
 from guidedog.collectors import make_collector
@@ -69,7 +70,8 @@ def test_recurrent_mode_over_sequences_equals_the_step_by_step_unroll_across_epi
     _, batch = collect(env, parts.policy, frames=4 * 12, batches=2)
     assert not batch["is_init"][:, 0].all()  # rows start inside episodes, from the state carried from batch 1 ...
     assert batch["is_init"][:, 1:].any()  # ... and episodes restart inside the rows
-    actor, critic = parts.loss.actor_network, parts.loss.critic_network
+    model = parts.modules["actor_critic"]
+    actor, critic = model.get_policy_operator(), model.get_value_operator()
     with torch.no_grad():
         with set_recurrent_mode(True):
             logits = actor(batch.clone())["logits"]
@@ -84,9 +86,10 @@ def test_recurrent_mode_over_sequences_equals_the_step_by_step_unroll_across_epi
                             "is_init": torch.zeros_like(nxt["is_init"])}, batch_size=batch.batch_size)
         torch.testing.assert_close(batch["next", "state_value"], critic(ahead)["state_value"])
         # the loss over the [4, 12] sequences equals the loss of the 48 frames each from the state the collector
-        # carried into it, [48, 1] (TorchRL's losses always run in recurrent mode)
-        sequences = parts.loss(batch.clone())
-        frames = parts.loss(batch.reshape(-1, 1).clone())
+        # carried into it, [48, 1] (TorchRL's losses always run in recurrent mode; the trunk runs first, as in the
+        # update)
+        sequences = parts.loss(parts.trunk(batch.clone()))
+        frames = parts.loss(parts.trunk(batch.reshape(-1, 1).clone()))
     for key in ("loss_objective", "loss_critic", "loss_entropy"):
         torch.testing.assert_close(sequences[key], frames[key])
     assert abs(float(sequences["kl_approx"])) < 1e-6  # the ratio is 1 before any update
@@ -115,6 +118,32 @@ def test_the_update_shuffles_whole_sub_env_sequences():
         assert sorted(w for (w,) in which) == [0, 1, 2, 3]
     assert metrics["train/skipped_updates"] == 0 and "train/loss_objective" in metrics
     assert any(not torch.equal(a, b) for a, b in zip(before, loss.parameters(), strict=True))
+    env.close()
+
+
+def test_the_lstm_trunk_run_once_takes_the_two_pass_losss_gradients():
+    """The recurrent PPO's update runs the trunk (MLP and LSTM) once per minibatch of rows: in recurrent mode
+    the gradients are those of ClipPPOLoss on the whole actor and critic, which unrolls the LSTM twice."""
+    cfg, env, parts = recurrent_ppo(num_envs=4, time_limit=5)
+    (batch,) = collect(env, parts.policy, frames=4 * 8)
+    model = parts.modules["actor_critic"]
+    params = list(model.parameters())
+    two_pass = ClipPPOLoss(model.get_policy_operator(), model.get_value_operator(), entropy_coeff=cfg.entropy_coef,
+                           critic_coeff=cfg.critic_coef, normalize_advantage=cfg.normalize_advantage)
+    grads = []
+    with set_recurrent_mode(True):
+        with torch.no_grad():
+            parts.advantage(batch)
+        for loss, trunk in ((two_pass, None), (parts.loss, parts.trunk)):
+            for p in params:
+                p.grad = None
+            rows = batch.reshape(-1, batch.shape[-1]).clone()
+            out = loss(trunk(rows) if trunk is not None else rows)
+            (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+            grads.append([p.grad.clone() for p in params])
+    assert any(p is q for p in params for q in lstm_of(model).parameters())
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
     env.close()
 
 

@@ -49,6 +49,11 @@ class OnPolicyParts:
     ``recurrent``: the policy and value nets hold a recurrent state (TorchRL's LSTMModule), so advantages and
     losses run in recurrent mode over whole time sequences, and minibatches are sub-envs' rows of the batch
     (``minibatch_size`` frames' worth of them, at least one), not shuffled single frames.
+
+    ``trunk``: a module the updater runs on each minibatch before the loss, for a trunk the actor and critic
+    share: the loss then holds only the heads, which read the trunk's output, so the trunk runs forward and
+    backward once per gradient step instead of once for the actor and once for the critic (the same gradients).
+    The optimiser must hold the trunk's parameters too; the loss does not.
     """
 
     policy: nn.Module
@@ -64,3 +69,4 @@ class OnPolicyParts:
     schedules: Callable[[int], dict] | None = None
     extra_state: dict = field(default_factory=dict)
     recurrent: bool = False
+    trunk: nn.Module | None = None

@@ -13,7 +13,13 @@ from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import ConfigError, option, redefault
-from guidedog.modules import RECURRENT_KEYS, make_actor_critic, make_recurrent_actor_critic, recurrent_transforms
+from guidedog.modules import (
+    RECURRENT_KEYS,
+    make_actor_critic,
+    make_recurrent_actor_critic,
+    recurrent_transforms,
+    trunk_and_heads,
+)
 
 
 @dataclass
@@ -97,9 +103,10 @@ def build(cfg: PPOConfig, env) -> OnPolicyParts:
         advantage = GAE.for_recurrent(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     else:
         advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
+    trunk, actor_head, critic_head = trunk_and_heads(model)  # the updater runs the trunk once per minibatch
+    loss = ClipPPOLoss(actor_head, critic_head, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
                        critic_coeff=cfg.critic_coef, normalize_advantage=cfg.normalize_advantage)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
     def schedules(frames: int) -> dict:
         lr = linear(cfg.lr, cfg.lr_end, frames, cfg.total_frames)
@@ -111,7 +118,7 @@ def build(cfg: PPOConfig, env) -> OnPolicyParts:
         policy=actor, greedy=actor, loss=loss, advantage=advantage, modules={"actor_critic": model},
         optimizer=optimizer, frames_per_batch=cfg.frames_per_batch, epochs=cfg.epochs,
         minibatch_size=cfg.minibatch_size, grad_clip=cfg.max_grad_norm, schedules=schedules,
-        recurrent=bool(cfg.recurrent),
+        recurrent=bool(cfg.recurrent), trunk=trunk,
     )
 
 

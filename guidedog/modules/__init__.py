@@ -10,6 +10,7 @@ from guidedog.modules.networks import (
     count_parameters,
     make_actor_critic,
     make_q_network,
+    trunk_and_heads,
 )
 from guidedog.modules.qtable import QTable, QTableAverage
 from guidedog.modules.recurrent import (
@@ -23,4 +24,4 @@ from guidedog.modules.recurrent import (
 __all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "LSTM_HIDDEN", "RECURRENT_KEYS",
            "BoundedResidual", "HybridQ", "QTable", "QTableAverage", "SelectFeatures", "count_parameters",
            "distance_prior", "lstm_of", "make_actor_critic", "make_q_network", "make_recurrent_actor_critic",
-           "make_residual", "recurrent_transforms"]
+           "make_residual", "recurrent_transforms", "trunk_and_heads"]

@@ -96,6 +96,13 @@ def make_actor_critic(
     return with_heads(common, trunk_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation)
 
 
+def trunk_and_heads(model: ActorValueOperator) -> tuple[TensorDictModule, TensorDictModule, TensorDictModule]:
+    """An actor-critic's shared trunk, actor head and critic head. ``ClipPPOLoss(actor_head, critic_head)`` with
+    the trunk run on each minibatch first (``OnPolicyParts.trunk``) takes the same gradients as
+    ``ClipPPOLoss(model.get_policy_operator(), model.get_value_operator())``, which runs the trunk twice."""
+    return model.module[0], model.get_policy_head(), model.get_value_head()
+
+
 def shared_trunk(obs_size: int, shared: Sequence[int], activation: type[nn.Module]) -> tuple[nn.Module, int]:
     """The actor-critic's shared MLP (activated last layer) and its output size; no layers: the identity."""
     shared = list(shared)

@@ -67,6 +67,8 @@ class OnPolicyUpdater:
     def _minibatch(self, minibatch, sums: dict) -> int:
         """One gradient step on ``minibatch``, its loss terms added to ``sums``; 1 if it was taken, else 0."""
         parts = self.parts
+        if parts.trunk is not None:  # the shared trunk once, with gradients; the loss's heads read its output
+            minibatch = parts.trunk(minibatch)
         loss_td = parts.loss(minibatch)
         total = sum(v for k, v in loss_td.items() if k.startswith("loss"))
         if not _apply(parts.optimizer, total, parts.grad_clip):
