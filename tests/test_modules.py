@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from scripts import ROOT, load_benchmark  # tests/scripts.py
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Categorical, Composite, Unbounded
@@ -260,3 +261,15 @@ def test_networks_follow_the_configs_observation_keys(name):
         first = next(m for m in parts.greedy.modules() if isinstance(m, torch.nn.Linear))
         sizes[keys] = first.in_features
     assert list(sizes.values()) == [50, 2 + 2 + 36 + 1]
+
+
+def test_the_update_benchmark_times_both_ways_and_they_take_the_same_steps(capsys):
+    """benchmarks/ppo_update.py at a tiny size: both ways timed, and after the same minibatches the two copies of
+    the weights still agree (the trunk run once is the same maths as the two-pass loss)."""
+    bench = load_benchmark("ppo_update")
+    bench.main(["--recipe", str(ROOT / "recipes" / "ppo_dynamic.py"), "--steps", "4", "--rounds", "1", "--set",
+                "body=fast", "num_envs=4", "frames_per_batch=64", "minibatch_size=16"])
+    out = capsys.readouterr().out
+    assert "trunk once (the library's)" in out and "ratio (once / twice)" in out
+    drift = float(out.rsplit("largest weight difference after 4 steps each: ", 1)[1].split()[0])
+    assert drift < 1e-5
