@@ -121,3 +121,26 @@ def test_eval_on_a_held_out_set_plays_one_episode_per_maze(q_run, capsys):
     assert result["episodes"] == 2 and result["body"] == "fast"
     assert [row["layout"] for row in result["mazes"]] == ["heldout_static_000", "heldout_static_001"]
     assert all(row["start_distance"] > 0 for row in result["mazes"])  # each from its own start to its own goal
+
+
+@pytest.mark.parametrize("handler", [None, True])
+def test_a_held_out_set_in_batched_worlds_plays_each_mazes_own_episode(tmp_path_factory, handler):
+    """evaluate_set plays the mazes a chunk at a time as the sub-envs of one world (3 mazes, 2 a world): each
+    maze's episode is the one a world of that maze alone, seeded seed + k, plays, pedestrians (and handler) on.
+    The policy is an untrained PPO's, which reads the LiDAR: its path depends on where the pedestrians walk."""
+    from guidedog.envs import mazes
+    from guidedog.training.evaluation import evaluate_episodes, evaluate_set, load_run
+
+    run = tmp_path_factory.mktemp("ppo_run")
+    train("ppo", total_frames=64, run_dir=str(run), frames_per_batch=64, minibatch_size=32, eval_every=0,
+          **{**TINY, "time_limit": 30})
+    batched = evaluate_set(run, "heldout_dynamic", mazes_count=3, seed=11, body="fast", handler=handler,
+                           num_envs=2)
+    for k, maze in enumerate(mazes.heldout("heldout_dynamic")[:3]):
+        alone = load_run(run, "last", maze, 11 + k, 1, "fast", handler)
+        try:
+            (episode,) = evaluate_episodes(alone.env, alone.parts.greedy, 1)
+        finally:
+            alone.env.close()
+        assert batched["mazes"][k] == {"layout": maze.name, **episode}
+    assert batched["episodes"] == 3 and batched["seed"] == 11

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+from collections.abc import Sequence
 
 from torchrl.envs import Compose, TransformedEnv
 
@@ -56,9 +57,21 @@ def training_mazes(seed: int, count: int, pedestrians: int) -> tuple:
 
 
 def build_env(cfg, algorithm, layout: Layout, num_envs: int, seed: int, curriculum: bool,
-              training: bool = False) -> TransformedEnv:
-    """The batched env with the algorithm's transforms (see :func:`world_options`)."""
-    base = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
+              training: bool = False, mazes: Sequence[Layout] | None = None) -> TransformedEnv:
+    """The batched env with the algorithm's transforms (see :func:`world_options`). ``mazes`` (one per sub-env,
+    ``num_envs`` of them): sub-env i walks ``mazes[i]`` (its walls, pedestrians, start and goal) from
+    ``RandomState(seed + i)``, exactly as a world of that maze alone seeded ``seed + i`` would; the held-out
+    sets are evaluated so, many mazes at once."""
+    options = world_options(cfg, curriculum, training)
+    if mazes:
+        if len(mazes) != num_envs:
+            raise ValueError(f"{len(mazes)} mazes for {num_envs} sub-envs: give one maze per sub-env")
+        options.update(layouts=list(mazes))
+    base = make_env(layout, num_envs=num_envs, seed=seed, **options)
+    if mazes:
+        for i, maze in enumerate(mazes):
+            base.sim.set_maze(i, maze)
+        base.sim.seed(seed)  # fresh streams, as a world of one maze starts with (set_maze draws nothing today)
     return TransformedEnv(base, Compose(*algorithm.transforms(cfg, layout)))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from guidedog.algorithms import get_algorithm
-from guidedog.envs import resolve_layout
+from guidedog.envs import Layout, resolve_layout
 from guidedog.logging import to_jsonable
 from guidedog.logging.records import HANDLER_STATS, shortest_route, team_success
 from guidedog.training.checkpoint import check_checkpoint_name, checkpoint_path, load_checkpoint
@@ -37,9 +38,10 @@ def evaluate(env, policy, episodes: int, route_length: float, frames_hook=None) 
 
 
 def evaluate_episodes(env, policy, episodes: int, frames_hook=None) -> list[dict]:
-    """The per-episode statistics of :func:`evaluate`'s greedy episodes, unaggregated."""
+    """The per-episode statistics of :func:`evaluate`'s greedy episodes, unaggregated: sub-env i plays episodes
+    i, i + N, ... (N sub-envs), and the list is in that order (with ``episodes`` = N, row i is sub-env i's)."""
     n = env.batch_size[0]
-    results: list[dict] = []
+    results: list[tuple[int, dict]] = []
     started = np.zeros(n, dtype=np.int64) + 1  # episodes begun per sub-env
     quota = np.array([len(range(i, episodes, n)) for i in range(n)])
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -54,9 +56,10 @@ def evaluate_episodes(env, policy, episodes: int, frames_hook=None) -> list[dict
                                    else ())
             for i in np.flatnonzero(done):
                 if started[i] <= quota[i]:
-                    results.append({k: float(stepped["next", "episode", k][i].item()) for k in keys})
+                    results.append((i + n * (started[i] - 1),
+                                    {k: float(stepped["next", "episode", k][i].item()) for k in keys}))
                 started[i] += 1
-    return results
+    return [row for _, row in sorted(results, key=lambda item: item[0])]
 
 
 def summarise(results: list[dict], route_length: float) -> dict:
@@ -127,14 +130,16 @@ def evaluated_config(run_dir: str | Path, body: str | None = None):
 
 
 def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
-             num_envs: int = 1, body: str | None = None, handler: bool | None = None) -> LoadedRun:
+             num_envs: int = 1, body: str | None = None, handler: bool | None = None,
+             mazes: Sequence[Layout] | None = None) -> LoadedRun:
     """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
     saw; with ``body``, default the run's ``eval_body``: the quadruped, also for a policy trained on the fast
     body) and parts from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed``
     defaults to the run's seed + 20000: streams no training or periodic evaluation used. ``handler=True`` puts
     the handler (the run's own handler keys) in the world of a policy trained without one, its observation
     unchanged: how much the handler changes the task; ``False`` for a run trained with one is an error (its
-    policy observes it)."""
+    policy observes it). ``mazes`` (in place of ``layout`` and ``num_envs``): one sub-env per maze, sub-env i on
+    ``mazes[i]`` (see :func:`~guidedog.training.envs.build_env`)."""
     check_checkpoint_name(checkpoint)
     algorithm, cfg = evaluated_config(run_dir, body)
     folder = RunFolder(run_dir)
@@ -143,9 +148,12 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
     elif handler is False and getattr(cfg, "handler", False):
         raise ValueError(f"{str(run_dir)!r} was trained with the handler and its policy observes it: evaluate it "
                          "with the handler (leave out handler=off)")
-    world = resolve_layout(layout or cfg.layout)
+    if mazes:
+        world, num_envs = mazes[0], len(mazes)
+    else:
+        world = resolve_layout(layout or cfg.layout)
     seed = default_seed(cfg) if seed is None else int(seed)
-    env = build_env(cfg, algorithm, world, num_envs, seed, curriculum=False)
+    env = build_env(cfg, algorithm, world, num_envs, seed, curriculum=False, mazes=mazes)
     try:
         parts = algorithm.build(cfg, env)
         state = load_checkpoint(checkpoint_path(folder.path, checkpoint), modules=parts.modules,
@@ -180,27 +188,30 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
 
 
 def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes_count: int | None = None,
-                 seed: int | None = None, body: str | None = None, handler: bool | None = None) -> dict:
+                 seed: int | None = None, body: str | None = None, handler: bool | None = None,
+                 num_envs: int = 25) -> dict:
     """One greedy episode on each maze of the held-out set ``name`` (``heldout_static``, ``heldout_dynamic``),
     from its own start to its own goal: the generalisation measure (issue 15). Maze k runs with the env seed
-    ``seed + k`` (default: the run's seed + 20000 + k). Writes ``<run_dir>/eval/<name>[_fast]_<ckpt>_s<seed>.json``
-    with the summary and one row per maze."""
+    ``seed + k`` (default: the run's seed + 20000 + k). The mazes play ``num_envs`` at a time, as the sub-envs of
+    one batched world (:func:`load_run`'s ``mazes``): maze k's episode is the one a world of maze k alone, seeded
+    ``seed + k``, plays (tested), in a fraction of the time. Writes
+    ``<run_dir>/eval/<name>[_fast]_<ckpt>_s<seed>.json`` with the summary and one row per maze."""
     from guidedog.envs import mazes
 
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     layouts = mazes.heldout(name)[:mazes_count]
-    rows, results = [], []
-    first_seed = None
-    for k, maze in enumerate(layouts):
-        maze_seed = seed if first_seed is None else first_seed + k  # the first maze: the given or default seed
-        run = load_run(run_dir, checkpoint, maze, maze_seed, 1, body, handler)
-        if first_seed is None:
-            first_seed, cfg, frames = run.seed, run.cfg, run.state["counters"]["frames"]
+    first_seed = default_seed(evaluated_config(run_dir, body)[1]) if seed is None else int(seed)
+    results = []
+    for start in range(0, len(layouts), num_envs):
+        chunk = layouts[start:start + num_envs]
+        run = load_run(run_dir, checkpoint, seed=first_seed + start, body=body, handler=handler, mazes=chunk)
         try:
-            episode = evaluate_episodes(run.env, run.parts.greedy, 1)[0]
+            results += evaluate_episodes(run.env, run.parts.greedy, len(chunk))
         finally:
             run.env.close()
-        results.append(episode)
-        rows.append({"layout": maze.name, **episode})
+    cfg, frames = run.cfg, run.state["counters"]["frames"]
+    rows = [{"layout": maze.name, **episode} for maze, episode in zip(layouts, results, strict=True)]
     result = {"run_dir": str(run_dir), "algorithm": cfg.algorithm, "trained_on": cfg.layout, "layout": name,
               "body": cfg.body, "handler": getattr(cfg, "handler", False), "checkpoint": checkpoint, "frames": frames,
               "seed": first_seed, **summarise(results, float("nan")), "mazes": rows}
