@@ -99,6 +99,9 @@ def test_snapshots_keep_each_evaluated_policy_for_a_learning_curve_measured_late
     assert written_evaluation(run, "heldout_static", "frames_128", "fast", 1)["frames"] == 128
     assert written_evaluation(run, "heldout_static", "frames_128", "fast", 2) is None
     assert written_evaluation(run, "heldout_static", "frames_128", "quadruped", 1) is None
+    snapshot = run / "checkpoints" / "frames_128.pt"  # a checkpoint written after the evaluation: stale
+    os.utime(snapshot, (snapshot.stat().st_atime, snapshot.stat().st_mtime + 3600))
+    assert written_evaluation(run, "heldout_static", "frames_128", "fast", 1) is None
     plain = tmp_path / "plain"  # off by default: last.pt and best.pt only
     train("ppo", total_frames=64, run_dir=str(plain), eval_every=64, frames_per_batch=64, minibatch_size=32, **TINY)
     assert not list((plain / "checkpoints").glob("frames_*.pt"))

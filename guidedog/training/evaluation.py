@@ -225,8 +225,14 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
 def written_evaluation(run_dir: str | Path, layout: str, checkpoint: str, body: str, episodes: int) -> dict | None:
     """What an evaluation of ``checkpoint`` on ``layout`` (a map or a held-out set) with ``episodes`` episodes on
     ``body``, without a handler, already wrote into ``<run_dir>/eval/`` (any env seed), without its per-maze rows;
-    None if none did. Lets a benchmark read back what ``guidedog eval`` measured instead of measuring it again."""
+    None if none did. Lets a benchmark read back what ``guidedog eval`` measured instead of measuring it again.
+    An evaluation older than the checkpoint file is not read back: it measured an earlier policy of that name
+    (``last.pt`` of a run resumed since)."""
+    written = checkpoint_path(run_dir, checkpoint)
+    since = written.stat().st_mtime if written.is_file() else 0.0  # no checkpoint left: nothing newer
     for path in sorted((Path(run_dir) / "eval").glob(f"{layout}{_file_tag(body, False)}_{checkpoint}_s*.json")):
+        if path.stat().st_mtime < since:
+            continue
         result = json.loads(path.read_text())
         if (result.get("layout"), result.get("body"), result.get("episodes"), result.get("handler")) == (
                 layout, body, episodes, False):
