@@ -13,11 +13,11 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.common import linear, observation_transforms, reward_transform
 from guidedog.algorithms.dqn import DQNConfig
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
+from guidedog.envs.transforms import EpisodeStatistics
 from guidedog.errors import one_line_errors
 from guidedog.modules import make_q_network
 from guidedog.training import assemble, config_from_cli, open_folder
@@ -25,10 +25,11 @@ from guidedog.training.envs import uses_curriculum, world_options
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):
-    """Named keys from the world; the flat observation, the reward and per-episode totals as transforms."""
+    """Named keys from the world; the flat observation (frame_stack: the last N), the reward and per-episode
+    totals as transforms."""
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     reward = reward_transform(cfg, layout)  # progress shaping (default) or the thesis's scheme
-    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), reward, EpisodeStatistics()))
+    return TransformedEnv(env, Compose(*observation_transforms(cfg), reward, EpisodeStatistics()))
 
 
 def main(argv):

@@ -13,12 +13,12 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.common import linear, observation_transforms, reward_transform
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.ppo import PPOConfig
 from guidedog.config import ConfigError
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
+from guidedog.envs.transforms import EpisodeStatistics
 from guidedog.errors import one_line_errors
 from guidedog.modules import make_actor_critic, trunk_and_heads
 from guidedog.training import assemble, config_from_cli, open_folder
@@ -27,10 +27,11 @@ from guidedog.training.envs import uses_curriculum, world_options
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):
     """The batched world emits named keys (lidar, gps, goal_vector, events, ...); transforms make what PPO reads:
-    the flat observation, the reward, per-episode totals (curriculum starts and time limits: options)."""
+    the flat observation (frame_stack: the last N), the reward, per-episode totals (curriculum starts and time
+    limits: options)."""
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     reward = reward_transform(cfg, layout)  # progress shaping (default) or the thesis's scheme
-    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), reward, EpisodeStatistics()))
+    return TransformedEnv(env, Compose(*observation_transforms(cfg), reward, EpisodeStatistics()))
 
 
 def main(argv):

@@ -32,12 +32,12 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from guidedog.algorithms.common import handler_reward, linear, reward_transform
+from guidedog.algorithms.common import handler_reward, linear, observation_transforms, reward_transform
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.ppo import PPOConfig
 from guidedog.config import ConfigError
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
+from guidedog.envs.transforms import EpisodeStatistics
 from guidedog.errors import one_line_errors
 from guidedog.modules import make_actor_critic, trunk_and_heads
 from guidedog.training import assemble, config_from_cli, open_folder
@@ -52,12 +52,12 @@ DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collisi
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):
     """The batched world with the handler (world_options passes handler=True and its knobs); the transforms: the
-    flat observation (the handler's keys appended to the thesis's), the dog's reward, the handler's terms added
-    to it, and per-episode totals with the handler's (collisions, near misses, clearance, path, tension, team
-    arrival)."""
+    flat observation (the handler's keys appended to the thesis's; frame_stack: the last N), the dog's reward,
+    the handler's terms added to it, and per-episode totals with the handler's (collisions, near misses,
+    clearance, path, tension, team arrival)."""
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     handler = handler_reward(cfg)  # HandlerReward with the config's weights
-    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), reward_transform(cfg, layout), handler,
+    return TransformedEnv(env, Compose(*observation_transforms(cfg), reward_transform(cfg, layout), handler,
                                        EpisodeStatistics(handler=True)))
 
 

@@ -118,3 +118,36 @@ def test_the_generalisation_recipes_train_and_resume_at_tiny_size(tmp_path, monk
     assert cfg["body"] == "fast" and cfg["observation_mode"] == "route_hint" and cfg["train_mazes"] == 3
     assert cfg["algorithm"] == recipe.split("_")[0] and cfg["arcs"] is True
     assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 512
+
+
+def test_frame_stack_gives_the_network_the_last_n_observations_restarted_at_each_episode():
+    """frame_stack=3 (TorchRL's CatFrames after the flat observation): at a reset the first observation fills
+    all three slots; each step shifts them, the newest last; a sub-env whose episode ended starts over while the
+    others go on. The networks built from the env's specs read the 3x wider vector; tabular Q refuses the key."""
+    import torch
+    from torchrl.envs import Compose
+
+    ppo = get_algorithm("ppo")
+    cfg = ppo.default_config(layout="simple", body="fast", frame_stack=3, time_limit=4)
+    layout = ge.resolve_layout("simple")
+    flat = TransformedEnv(ge.make_env(layout, num_envs=3, seed=0, body="fast", time_limit=4),
+                          Compose(FlatObservation(cfg.observation_keys)))
+    env = TransformedEnv(ge.make_env(layout, num_envs=3, seed=0, body="fast", time_limit=4),
+                         Compose(*ppo.transforms(cfg, layout)))
+    width = flat.observation_spec["observation"].shape[-1]
+    assert env.observation_spec["observation"].shape == (3, 3 * width)
+    td, plain = env.reset(), flat.reset()
+    env.base_env.sim.steps[:] = flat.base_env.sim.steps[:] = [0, 1, 2]  # the episodes end at different steps
+    history = [plain["observation"]] * 3
+    for _ in range(6):
+        assert torch.equal(td["observation"], torch.cat(history, -1))
+        td["action"] = plain["action"] = torch.tensor([0, 1, 0])
+        stepped, td = env.step_and_maybe_reset(td)
+        was, plain = flat.step_and_maybe_reset(plain)
+        done = was["next", "done"].reshape(3)
+        assert torch.equal(stepped["next", "done"].reshape(3), done)
+        history = [torch.where(done[:, None], plain["observation"], h) for h in history[1:]] + [plain["observation"]]
+    assert done.any() and not done.all()
+    assert ppo.build(cfg, env).greedy(env.reset())["action"].shape == (3,)
+    with pytest.raises(ConfigError, match="config key 'frame_stack'"):
+        get_algorithm("q").default_config(frame_stack=2)

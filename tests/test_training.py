@@ -41,7 +41,7 @@ def assert_same_modules(run_a, run_b):
 
 @pytest.mark.parametrize("name, extra", [("q_dynamic", ()), ("q_dynamic", ("consistent=true",)),
                                          ("q_dynamic", ("action_gap=0.5",)), ("q_dynamic", ("n_steps=2",)),
-                                         ("dqn_dynamic", ()), ("ppo_dynamic", ()),
+                                         ("dqn_dynamic", ()), ("ppo_dynamic", ()), ("ppo_dynamic", ("frame_stack=2",)),
                                          ("hybrid_q_dynamic", ())])
 def test_recipe_composes_the_same_run_as_train(name, extra, tmp_path):
     """Each recipe spells out the composition (world, transforms, modules, loss, trainer): it must be the run
@@ -61,7 +61,7 @@ def test_recipe_composes_the_same_run_as_train(name, extra, tmp_path):
     assert saved["layout"] == "dynamic" and saved["algorithm"] == algo
     recipe_rows, train_rows = rows(tmp_path / "recipe" / "episodes.csv"), rows(tmp_path / "train" / "episodes.csv")
     assert recipe_rows and recipe_rows == train_rows
-    assert float(recipe_rows[0]["start_distance"]) != float(recipe_rows[-1]["start_distance"])  # curriculum on
+    assert len({row["start_distance"] for row in recipe_rows}) > 1  # curriculum on: starts vary
     assert_same_modules(tmp_path / "recipe", tmp_path / "train")  # the same updates too
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from torchrl.envs import Compose
+from torchrl.envs import CatFrames, Compose
 
 from guidedog.config import ConfigError, RunConfig, option
 from guidedog.envs.bodies import BODIES
@@ -39,6 +39,9 @@ class NavigationConfig(RunConfig):
     observation_mode: str = option("", "a preset of observation_keys: gps (the thesis's) | map_free (no absolute "
                                        "position) | route_hint (map_free + the direction ~1 m down the route); "
                                        "empty: observation_keys as given", choices=("", *OBSERVATION_MODES))
+    frame_stack: int = option(1, "the flat observations of the last N macros side by side (TorchRL's CatFrames; "
+                                 "an episode's first repeated until there are N), so a feed-forward network sees "
+                                 "how the pedestrians move; 1: the current one only", minimum=1, maximum=8)
     reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)",
                          choices=("progress", "thesis"))
     progress_scale: float = option(1.0, "progress reward per metre of geodesic distance gained")
@@ -157,13 +160,22 @@ def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | Non
     """[FlatObservation, grid?, reward transform, HandlerReward?, EpisodeStatistics] for ``cfg``: every
     algorithm's env has "observation" (the flat vector of ``cfg.observation_keys``); the tabular ones give their
     ``grid`` state; the handler's reward terms only when the handler is on and one of their weights is not 0."""
-    transforms = [FlatObservation(cfg.observation_keys)]
+    transforms = observation_transforms(cfg)
     if grid is not None:
         transforms.append(grid)
     transforms.append(reward_transform(cfg, layout))
     if cfg.handler and any(getattr(cfg, key) for key in HANDLER_REWARD_KEYS):
         transforms.append(handler_reward(cfg))
     transforms.append(EpisodeStatistics(handler=cfg.handler))
+    return transforms
+
+
+def observation_transforms(cfg: NavigationConfig) -> list:
+    """The network's "observation": the flat vector of ``cfg.observation_keys`` and, with ``frame_stack`` N > 1,
+    TorchRL's CatFrames over it (the last N side by side, oldest first; reset per sub-env at episode starts)."""
+    transforms = [FlatObservation(cfg.observation_keys)]
+    if cfg.frame_stack > 1:
+        transforms.append(CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["observation"]))
     return transforms
 
 

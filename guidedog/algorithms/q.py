@@ -70,6 +70,9 @@ class QConfig(NavigationConfig):
     def __post_init__(self):
         super().__post_init__()
         check_epsilon(self)
+        if self.frame_stack > 1:
+            raise ConfigError("config key 'frame_stack': the table is indexed by the grid state, not the network "
+                              "observation frame_stack stacks (ppo, dqn)")
         if self.consistent and self.action_gap:
             raise ConfigError("config key 'action_gap': with consistent=true the table diverges (a self-loop's "
                               "target grows faster than the entry); use one of the two")
