@@ -18,11 +18,10 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import importlib.util
 import os
+import runpy
 import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -33,17 +32,14 @@ from guidedog.algorithms import get_algorithm  # noqa: E402
 from guidedog.collectors import make_collector  # noqa: E402
 from guidedog.config import apply_overrides  # noqa: E402
 from guidedog.envs import resolve_layout  # noqa: E402
-from guidedog.modules import trunk_and_heads  # noqa: E402
 from guidedog.training.envs import build_env  # noqa: E402
 from guidedog.training.updaters import OnPolicyUpdater  # noqa: E402
 
 
 def recipe_defaults(path: str) -> dict:
-    """The recipe's ``DEFAULTS`` (imported, not run), or {} for a recipe on ppo's own defaults."""
-    spec = importlib.util.spec_from_file_location(Path(path).stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return dict(getattr(module, "DEFAULTS", {}))
+    """The recipe's ``DEFAULTS`` (its module run without its ``__main__`` block), or {} for a recipe on ppo's own
+    defaults."""
+    return dict(runpy.run_path(path).get("DEFAULTS", {}))
 
 
 def two_pass(parts, cfg):
@@ -79,10 +75,9 @@ def main(argv=None) -> int:
     collector.shutdown()
     with torch.no_grad():
         once.advantage(batch)
-    trunk, _, _ = trunk_and_heads(once.modules["actor_critic"])
     print(f"{args.recipe}: {cfg.frames_per_batch}-frame batch, minibatch {cfg.minibatch_size}, trunk "
           f"{list(cfg.shared)}, heads {list(cfg.actor_hidden)} / {list(cfg.critic_hidden)}, "
-          f"{sum(p.numel() for p in trunk.parameters())} of "
+          f"{sum(p.numel() for p in once.trunk.parameters())} of "
           f"{sum(p.numel() for p in once.modules['actor_critic'].parameters())} parameters in the trunk")
     seconds = {"trunk once (the library's)": 0.0, "trunk twice (ClipPPOLoss on actor and critic)": 0.0}
     ways = dict(zip(seconds, (once, twice), strict=True))
