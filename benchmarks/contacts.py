@@ -1,15 +1,18 @@
-"""Where a policy's collisions happen: next to a pedestrian or away from every pedestrian (at a wall).
+"""Where a policy's collisions happen: what the dog touched (a wall or a pedestrian), and how near the pedestrians were.
 
-    python benchmarks/contacts.py RUN [--episodes 25] [--checkpoint last] [--detail] [--handler]
+    python benchmarks/contacts.py RUN [--episodes 25] [--layout MAP_OR_SET] [--checkpoint last] [--body B]
+        [--detail] [--handler]
 
-Plays the run's greedy policy from the fixed start for ``--episodes`` episodes (one per sub-env, the evaluation
-seeds of ``guidedog eval``) and, at every macro with a collision, measures the centre distance from the dog to
-the nearest pedestrian (its body is 0.2 m in radius; the dog's legs reach beyond its centre by a few tenths of a
-metre): a collision with a pedestrian that close is likely a contact with it, one with none within a metre is a
-wall. A proxy: the contact sensors do not say what the dog touched. Prints the collision macros per episode
-and the distances; ``--detail`` also prints one line per collision macro: the episode, the macro, which
-pedestrian was nearest, its distance, its bearing from the dog's heading (degrees, counter-clockwise), how far
-it moved in that macro (0: it stopped for the dog) and the macro the dog chose.
+Plays the run's greedy policy for ``--episodes`` episodes, one per sub-env, on the evaluation seeds of ``guidedog
+eval``: from the fixed start of the run's map (or ``--layout``'s), or, with ``--layout heldout_dynamic`` (or
+``heldout_static``), one episode on each of the set's first ``--episodes`` mazes, each from its own start to its
+own goal, the episodes ``guidedog eval RUN layout=heldout_dynamic`` plays. At every macro with a collision it
+reads what the dog touched from the world's two contact sensors (the simulator's ``touched``: the walls, the
+crowd) and the centre distance from the dog to the nearest pedestrian. Prints the collision macros per episode,
+the episodes with a collision by what they touched, and the macros by kind; ``--detail`` also prints one line per
+collision macro: the episode, the macro, what was touched, which pedestrian was nearest, its distance, its bearing
+from the dog's heading (degrees, counter-clockwise), how far it moved in that macro (0: it stopped for the dog)
+and the macro the dog chose.
 
 ``--handler`` (issue 16; a run trained without the handler walks with one, its observation unchanged) does the
 same for the handler's collisions: at every macro where the handler touched something, the centre distance from
@@ -27,6 +30,8 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+from guidedog.envs import mazes
+from guidedog.envs.world import CONTACT_KINDS
 from guidedog.training.evaluation import load_run
 
 NEAR_HANDLER = 0.5  # m, handler centre to pedestrian centre: bodies of 0.2 m each, so closer is likely a contact
@@ -57,6 +62,9 @@ def main(argv=None) -> None:
     parser.add_argument("run")
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--checkpoint", default="last", choices=("last", "best"))
+    parser.add_argument("--layout", default=None, help="a map, or a held-out set: one episode on each of its first "
+                        "--episodes mazes (default: the run's map)")
+    parser.add_argument("--body", default=None, help="quadruped or fast (default: the run's evaluation body)")
     parser.add_argument("--detail", action="store_true", help="one line per collision macro")
     parser.add_argument("--handler", action="store_true", help="the handler's collisions (the handler on)")
     args = parser.parse_args(argv)
@@ -64,15 +72,19 @@ def main(argv=None) -> None:
     if args.handler:
         return handler_contacts(args)
     n = args.episodes
-    run = load_run(args.run, args.checkpoint, num_envs=n)
+    run = load_run(args.run, args.checkpoint, body=args.body, **world_of(args.layout, n))
+    n = run.env.base_env.sim.num_envs
     sim = run.env.base_env.sim
-    per_episode, distances, details = np.zeros(n, dtype=int), [], []
+    per_kind = {kind: np.zeros(n, dtype=int) for kind in CONTACT_KINDS}
+    per_episode = np.zeros(n, dtype=int)
+    distances, details = [], []
     before = sim.pedestrian_positions.reshape(n, -1, 2).copy()
     for macro, td, finished in greedy_steps(run, n):
         action = td["action"].reshape(n, -1)
         action = (action.argmax(-1) if action.shape[-1] > 1 else action[:, 0]).numpy()
         nxt = td["next"]
         collided = nxt["collision"].reshape(-1).numpy().astype(bool) & ~finished
+        touched = {kind: hit & ~finished for kind, hit in sim.touched.items()}
         dog = nxt["gps"].reshape(n, -1).numpy()[:, :2]
         heading = nxt["heading"].reshape(n, -1).numpy()
         yaw = np.arctan2(heading[:, 1], heading[:, 0]) if heading.shape[1] == 2 else heading[:, 0]
@@ -80,29 +92,45 @@ def main(argv=None) -> None:
         gap = np.linalg.norm(peds - dog[:, None, :], axis=-1)
         which = gap.argmin(axis=1)
         distances += gap.min(axis=1)[collided].tolist()
+        per_episode += collided
         for i in np.flatnonzero(collided):
             rel = peds[i, which[i]] - dog[i]
             bearing = (np.degrees(np.arctan2(rel[1], rel[0]) - yaw[i]) + 180) % 360 - 180
             moved = np.linalg.norm(peds[i, which[i]] - before[i, which[i]])
-            details.append((i, macro, which[i], gap[i, which[i]], bearing, moved, action[i]))
+            kinds = "+".join(kind for kind in CONTACT_KINDS if touched[kind][i])
+            details.append((i, macro, kinds, which[i], gap[i, which[i]], bearing, moved, action[i]))
         before = peds
-        per_episode += collided
-    d = np.array(distances)
+        for kind in CONTACT_KINDS:
+            per_kind[kind] += touched[kind]
+    walls, crowd = per_kind["walls"] > 0, per_kind["crowd"] > 0
     print(f"collision macros per episode: {per_episode.tolist()}")
+    print(f"{n} episodes; with a collision: {(walls | crowd).sum()} (walls only {(walls & ~crowd).sum()}, "
+          f"pedestrians only {(crowd & ~walls).sum()}, both {(walls & crowd).sum()})")
+    for kind, label in (("walls", "wall"), ("crowd", "pedestrian")):
+        print(f"{label} contact macros: {per_kind[kind].sum()}; per episode {per_kind[kind].tolist()}")
+    d = np.array(distances)
     print(f"{len(d)} collision macros; nearest pedestrian within 0.45 m: {(d < 0.45).sum()}, 0.45-0.7 m: "
           f"{((d >= 0.45) & (d < 0.7)).sum()}, farther: {(d >= 0.7).sum()}")
-    print("distances (m):", np.round(np.sort(d), 2).tolist())
     if args.detail:
-        for episode, macro, which, gap, bearing, moved, action in details:
-            print(f"episode {episode:2d} macro {macro:3d} pedestrian {which} at {gap:.2f} m, bearing {bearing:4.0f} "
-                  f"deg, moved {moved:.3f} m, action {action}")
+        for episode, macro, kinds, which, gap, bearing, moved, action in details:
+            print(f"episode {episode:2d} macro {macro:3d} touched {kinds:<11} pedestrian {which} at {gap:.2f} m, "
+                  f"bearing {bearing:4.0f} deg, moved {moved:.3f} m, action {action}")
+
+
+def world_of(layout: str | None, n: int) -> dict:
+    """``load_run``'s world arguments: ``n`` sub-envs on a map (None: the run's own), or the first ``n`` mazes of a
+    held-out set, one each."""
+    if layout in mazes.HELDOUT_SETS:
+        return {"mazes": mazes.heldout(layout)[:n]}
+    return {"layout": layout, "num_envs": n}
 
 
 def handler_contacts(args) -> None:
     """``--handler``: per episode the handler's collision macros; per macro the nearest pedestrian's distance and
     the handler's cell."""
     n = args.episodes
-    run = load_run(args.run, args.checkpoint, num_envs=n, handler=True)
+    run = load_run(args.run, args.checkpoint, body=args.body, handler=True, **world_of(args.layout, n))
+    n = run.env.base_env.sim.num_envs
     sim = run.env.base_env.sim
     per_episode, details = np.zeros(n, dtype=int), []
     for macro, td, finished in greedy_steps(run, n):

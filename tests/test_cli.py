@@ -147,3 +147,24 @@ def test_a_held_out_set_in_batched_worlds_plays_each_mazes_own_episode(tmp_path_
             alone.env.close()
         assert batched["mazes"][k] == {"layout": maze.name, **episode}
     assert batched["episodes"] == 3 and batched["seed"] == 11
+
+
+def test_contacts_on_a_held_out_set_counts_what_eval_counts_and_says_what_was_touched(tmp_path, capsys):
+    """benchmarks/contacts.py --layout heldout_dynamic plays the episodes `guidedog eval` plays on the set's mazes
+    (the same seeds, one maze a sub-env): its collision macros per episode are eval's per-maze collisions, and
+    every one of them is a wall or a pedestrian. A 64-frame table's greedy macro is FORWARD nearly everywhere: it
+    walks into walls."""
+    from guidedog.training.evaluation import evaluate_set
+
+    run = tmp_path / "q"
+    train("q", total_frames=64, run_dir=str(run), **{**TINY, "time_limit": 60})
+    result = evaluate_set(run, "heldout_dynamic", mazes_count=4, body="fast")
+    load_benchmark("contacts").main([str(run), "--layout", "heldout_dynamic", "--episodes", "4", "--body", "fast",
+                                     "--detail"])
+    printed = capsys.readouterr().out
+    counts = json.loads(printed.split("collision macros per episode: ")[1].splitlines()[0])
+    assert counts == [row["collisions"] for row in result["mazes"]] and sum(counts) > 0
+    walls = json.loads(printed.split("wall contact macros: ")[1].split("per episode ")[1].splitlines()[0])
+    crowd = json.loads(printed.split("pedestrian contact macros: ")[1].split("per episode ")[1].splitlines()[0])
+    assert all(max(w, c) <= n <= w + c for w, c, n in zip(walls, crowd, counts, strict=True))
+    assert printed.count("\nepisode ") == sum(counts) and " touched walls" in printed

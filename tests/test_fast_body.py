@@ -76,8 +76,21 @@ def test_walls_stop_it_with_a_real_contact():
     for _ in range(20):
         obs = sim.step(np.array([Macro.FORWARD]))
         collided |= bool(obs["collision"][0, 0])
+        assert sim.touched["walls"][0] == obs["collision"][0, 0] and not sim.touched["crowd"][0]  # says what
     assert collided
     assert obs["gps"][0, 0] < 2.0 - 0.15 + 0.03  # its front face stops at the wall (contacts are soft at 75 ms)
+    sim.reset()
+    assert not any(hit[0] for hit in sim.touched.values())
+
+
+def test_touched_tells_a_pedestrian_from_a_wall():
+    sim = ge.BatchedSimulator("dynamic", num_envs=2, seed=0, body="fast")
+    sim.reset()
+    ped = sim.pedestrian_positions[0, 0]
+    sim.place_robot([0], (ped[0] + 0.25, ped[1]), 0.0)  # sub-env 0's dog inside a pedestrian's reach
+    obs = sim.step(np.array([Macro.WAIT, Macro.WAIT]))
+    assert obs["collision"][:, 0].tolist() == [True, False]
+    assert sim.touched["crowd"].tolist() == [True, False] and not sim.touched["walls"].any()
 
 
 def test_noise_is_seeded_and_per_sub_env():

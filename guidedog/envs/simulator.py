@@ -39,7 +39,15 @@ from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig
 from guidedog.envs.pedestrians import AGENT_RADIUS, PEDESTRIAN_RADIUS, BatchedRoutes
 from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading
-from guidedog.envs.world import LIDAR_GEOMGROUP, POOL_GEOM_FIELDS, MazeSource, World, WorldIndex, switch_pool
+from guidedog.envs.world import (
+    CONTACT_KINDS,
+    LIDAR_GEOMGROUP,
+    POOL_GEOM_FIELDS,
+    MazeSource,
+    World,
+    WorldIndex,
+    switch_pool,
+)
 
 # MjData's integration state (mjSTATE_INTEGRATION): mujoco.batch binds these as views of each simulation's state
 MJ_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl", "qfrc_applied",
@@ -211,6 +219,7 @@ class BatchedSimulator:
         if self.world.wall_pool:  # every sub-env starts on the first maze, its unused pedestrians parked
             for i in range(n):
                 self._switch(i, self.layout)
+        self._touched = np.zeros((n, len(CONTACT_KINDS)), dtype=bool)
         self._observe(np.arange(n), collided=np.zeros(n, dtype=bool))
 
     @contextmanager
@@ -291,6 +300,7 @@ class BatchedSimulator:
         self.steps[ids] = 0
         self.previous_action[ids] = Macro.WAIT
         self._reset_follower(ids)
+        self._touched[ids] = False
         self._observe(ids, collided=np.zeros(len(ids), dtype=bool))
         return self.observation()
 
@@ -458,8 +468,10 @@ class BatchedSimulator:
         with self._timed("physics rollout"):
             record = self.batch.rollout(self.steps_per_macro, control=control, record=("sensordata",))
         self.steps += 1
-        self._observe(np.arange(self.num_envs), obstacle_contact(record["sensordata"][:, :, idx.contact_rows]),
-                      diverged=self._diverged(time_before), record=record["sensordata"])
+        counts = record["sensordata"][:, :, idx.contact_rows]
+        self._touched = np.any(counts > 0.5, axis=1)
+        self._observe(np.arange(self.num_envs), obstacle_contact(counts), diverged=self._diverged(time_before),
+                      record=record["sensordata"])
         return self.observation()
 
     def _diverged(self, time_before: np.ndarray) -> np.ndarray:
@@ -651,6 +663,13 @@ class BatchedSimulator:
     def pedestrian_positions(self) -> np.ndarray:
         """(N, P, 2) metres: every pedestrian body's position, the parked ones of a pool included."""
         return self._qpos[:, self.index.ped_qpos].copy()
+
+    @property
+    def touched(self) -> dict[str, np.ndarray]:
+        """What each sub-env's dog touched during its last macro, by kind (:data:`CONTACT_KINDS`: ``walls``,
+        ``crowd``), (N,) bools each (all False after a reset). The ``collision`` event is their or; this says which
+        (``benchmarks/contacts.py``)."""
+        return {kind: self._touched[:, k].copy() for k, kind in enumerate(CONTACT_KINDS)}
 
     @property
     def handler_positions(self) -> np.ndarray | None:

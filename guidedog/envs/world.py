@@ -63,7 +63,8 @@ class World:
         for ped in self.pedestrians:
             self.arena.attach(ped, attach_site=self.arena.crowd_site)
         sensors = self.arena.mjcf_model.sensor
-        targets = {"walls": {"body2": self.arena.walls_body}, "crowd": {"subtree2": self.arena.crowd_body}}
+        bodies = {"walls": {"body2": self.arena.walls_body}, "crowd": {"subtree2": self.arena.crowd_body}}
+        targets = {kind: bodies[kind] for kind in CONTACT_KINDS}  # the sensors in CONTACT_KINDS's order
         self.contact_sensors = [
             sensors.add("contact", name=f"robot_{label}", subtree1=self.robot.root_body, data="found", **target)
             for label, target in targets.items()
@@ -285,6 +286,7 @@ class MazeSource:
         return self.layouts[rng.randint(len(self.layouts))]
 
 
+CONTACT_KINDS = ("walls", "crowd")  # what the robot's (and the handler's) contact sensors watch, in their order
 POOL_GEOM_FIELDS = ("geom_contype", "geom_conaffinity", "geom_group", "geom_rgba", "geom_pos", "geom_size",
                     "geom_aabb", "geom_rbound", "bvh_aabb")
 PARKED_BOX = ((0.0, 0.0, -5.0), (0.01, 0.01, 0.01))  # an unused pool box: small, 5 m under the floor
