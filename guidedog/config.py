@@ -114,6 +114,8 @@ class RunConfig(Validated):
     progress: bool = option(True, "show a progress bar")
     media: bool = option(True, "write a GIF of one greedy episode and a trajectory picture at the end")
     torch_threads: int = option(1, "torch threads while training (restored afterwards; 0: leave as is)", minimum=0)
+    update_threads: int = option(0, "torch threads during each update (the gradient steps, while the env waits), "
+                                    "torch_threads the rest of the time; 0: torch_threads throughout", minimum=0)
     checkpoint_replay_mb: int = option(1024, "a replay buffer up to this size (MiB) is saved in last.pt, so a resumed "
                                              "run continues exactly; a larger one starts empty again", minimum=0)
 

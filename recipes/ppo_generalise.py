@@ -32,6 +32,7 @@ DEFAULTS = dict(
     progress_scale=2.0, step_cost=0.1, collision_reward=-0.5, shared=(256, 256), epochs=8, minibatch_size=1024,
     frames_per_batch=8192, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
     lr_end=0.0,  # measured so (docs/generalisation.md); ppo's default now ends at 1e-4
+    update_threads=2,  # the gradient steps on both cores while the env waits (docs/generalisation.md)
     end_on=(),  # and without ppo's end-at-a-collision default
 )
 

@@ -368,3 +368,34 @@ def test_a_config_saved_before_a_key_existed_loads_as_that_run_trained(tmp_path)
     del saved["n_steps"]
     path.write_text(json.dumps(saved))
     assert load_config(q, path).n_steps == 1
+
+
+class ThreadSpy(Hook):
+    """Torch's thread count where the env collects (after each batch) and inside the updater's update."""
+
+    name = "thread_spy"
+
+    def __init__(self):
+        self.collecting, self.updating = set(), set()
+
+    def on_batch(self, trainer, batch):
+        self.collecting.add(torch.get_num_threads())
+
+
+@pytest.mark.parametrize("update_threads, expected", [(0, {1}), (2, {2})])
+def test_update_threads_hold_for_the_gradient_steps_only(update_threads, expected, tmp_path, monkeypatch):
+    from guidedog.training.updaters import OnPolicyUpdater
+
+    spy, update = ThreadSpy(), OnPolicyUpdater.update
+
+    def spied(self, batch, frames):
+        spy.updating.add(torch.get_num_threads())
+        return update(self, batch, frames)
+
+    monkeypatch.setattr(OnPolicyUpdater, "update", spied)
+    before = torch.get_num_threads()
+    train("ppo", layout="simple", run_dir=str(tmp_path), num_envs=2, time_limit=10, eval_every=0, progress=False,
+          media=False, total_frames=128, frames_per_batch=64, minibatch_size=32, epochs=1, torch_threads=1,
+          update_threads=update_threads, hooks=[spy])
+    assert spy.collecting == {1} and spy.updating == expected
+    assert torch.get_num_threads() == before  # restored after the run

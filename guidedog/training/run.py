@@ -143,7 +143,8 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
                       total_frames=cfg.total_frames, max_episodes=cfg.max_episodes, hooks=hooks,
                       modules=parts.modules, optimizers={"optimizer": optimizer} if optimizer is not None else {},
                       meta={"algorithm": cfg.algorithm, "layout": layout.name}, run_dir=folder.path,
-                      num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None, seed=cfg.seed,
+                      num_workers=cfg.num_workers, torch_threads=cfg.torch_threads or None,
+                      update_threads=cfg.update_threads or None, seed=cfg.seed,
                       replay_limit_mb=cfg.checkpoint_replay_mb, collector=cfg.collector,
                       num_collectors=cfg.num_collectors)
     if cfg.resume:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,8 @@ class Trainer:
     def __init__(self, env, policy, updater, *, total_frames: int, max_episodes: int = 0,
                  hooks: Sequence[Hook] = (), modules: dict | None = None, optimizers: dict | None = None,
                  meta: dict | None = None, run_dir: str | Path | None = None, num_workers: int = 1,
-                 torch_threads: int | None = 1, seed: int | None = None, replay_limit_mb: float = 1024,
+                 torch_threads: int | None = 1, update_threads: int | None = None, seed: int | None = None,
+                 replay_limit_mb: float = 1024,
                  collector: str = "local", num_collectors: int = 1):
         self.env, self.policy, self.updater = env, policy, updater
         self.total_frames, self.max_episodes = int(total_frames), int(max_episodes)
@@ -78,6 +80,7 @@ class Trainer:
         self.meta = dict(meta or {})
         self.dir = Path(run_dir) if run_dir is not None else None
         self.num_workers, self.torch_threads, self.seed = int(num_workers), torch_threads, seed
+        self.update_threads = update_threads
         self.collector_kind, self.num_collectors = collector, int(num_collectors)
         self.frames = 0
         self.episodes = 0
@@ -142,7 +145,8 @@ class Trainer:
                 self.episodes += int(batch["next", "done"].sum())
                 self.batch = batch
                 self._call("on_batch", batch)
-                self.metrics = self.updater.update(batch, self.frames)
+                with self._update_threads():
+                    self.metrics = self.updater.update(batch, self.frames)
                 if self.remote:
                     self.collector.update_policy_weights_()
                 self._call("on_update")
@@ -156,6 +160,21 @@ class Trainer:
             else:
                 self.collector.shutdown(close_env=self.num_workers > 1)
             self.collector = None
+
+    @contextmanager
+    def _update_threads(self):
+        """``update_threads`` torch threads for the gradient steps only: the update has the cores to itself while
+        the env waits, and collection keeps fewer (a policy forward on one batch of observations gains little, and
+        idle OpenMP workers would spin beside the physics threads)."""
+        if not self.update_threads:
+            yield
+            return
+        during = torch.get_num_threads()
+        torch.set_num_threads(self.update_threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(during)
 
     def _call(self, event: str, *args) -> None:
         for hook in self.hooks:
