@@ -62,6 +62,8 @@ class Trainer:
     1`` (one :class:`~torchrl.collectors.MultiSyncCollector` process each) or ``collector="ray"``
     (``num_collectors`` Ray actors of TorchRL's ``RayCollector``); weights are pushed to them after every update.
     ``modules``/``optimizers`` are what checkpoints hold besides the updater's and hooks' own state.
+    ``torch_threads``: torch's threads for the run (restored at the end); ``update_threads``: for the updates only
+    (a synchronous collector's env waits while the learner steps, so the update can have every core).
     """
 
     def __init__(self, env, policy, updater, *, total_frames: int, max_episodes: int = 0,
