@@ -166,8 +166,8 @@ class Trainer:
     @contextmanager
     def _update_threads(self):
         """``update_threads`` torch threads for the gradient steps only: the update has the cores to itself while
-        the env waits, and collection keeps fewer (a policy forward on one batch of observations gains little, and
-        idle OpenMP workers would spin beside the physics threads)."""
+        the env waits, and collection keeps ``torch_threads`` (the policy's forward on one step's observations is
+        small, and the physics has threads of its own)."""
         if not self.update_threads:
             yield
             return
