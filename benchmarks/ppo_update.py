@@ -1,7 +1,7 @@
 """PPO's gradient step with the shared trunk run once per minibatch against the two-pass loss, in one run.
 
     python benchmarks/ppo_update.py [--recipe recipes/ppo_generalise.py] [--steps 64] [--rounds 3]
-        [--set key=value ...]
+        [--threads 1 2] [--set key=value ...]
 
 Builds the library's PPO on a recipe's defaults (its ``DEFAULTS`` dict, if it has one, then ``--set``), collects
 one batch in its world, computes the advantages, then times ``--steps`` minibatch updates of each way, taking
@@ -10,7 +10,8 @@ turns for ``--rounds`` rounds so both see the same machine: the library's (``Cli
 model.get_value_operator())``, which runs the trunk for the actor and again for the critic. Each way has its own
 copy of the weights and its own Adam, so the two take the same steps. Prints ms per gradient step of each, their
 ratio, and the largest difference between the two copies' weights after the last round (the same maths: float
-rounding only).
+rounding only). ``--threads 1 2`` then times the library's step with each torch thread count in turns, on the
+same minibatches (what ``update_threads`` buys: the cores the env leaves idle during an update).
 """
 
 from __future__ import annotations
@@ -52,11 +53,30 @@ def two_pass(parts, cfg):
     return dataclasses.replace(parts, loss=loss, optimizer=optimizer, trunk=None, modules={"actor_critic": model})
 
 
+def time_threads(parts, minibatches, threads: list[int], rounds: int) -> None:
+    """ms per gradient step of ``parts``'s update with each torch thread count, taking turns ``rounds`` times."""
+    seconds = dict.fromkeys(threads, 0.0)
+    updater, sums = OnPolicyUpdater(parts), {}
+    for _ in range(rounds):
+        for n in threads:
+            torch.set_num_threads(n)
+            start = time.perf_counter()
+            for minibatch in minibatches:
+                updater._minibatch(minibatch, sums)
+            seconds[n] += time.perf_counter() - start
+    torch.set_num_threads(1)
+    steps = len(minibatches) * rounds
+    for n, total in seconds.items():
+        print(f"{f'trunk once, {n} torch threads':<48} {1000 * total / steps:7.1f} ms a gradient step "
+              f"({total / seconds[threads[0]]:.2f} of {threads[0]} thread{'s' if threads[0] > 1 else ''})")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--recipe", default="recipes/ppo_generalise.py")
     parser.add_argument("--steps", type=int, default=64, help="gradient steps a round, each way")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", nargs="*", type=int, default=[], help="torch thread counts to time in turns")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -97,6 +117,8 @@ def main(argv=None) -> int:
     drift = max(float((p - q).detach().abs().max()) for p, q in zip(once.modules["actor_critic"].parameters(),
                                                            twice.modules["actor_critic"].parameters(), strict=True))
     print(f"largest weight difference after {steps} steps each: {drift:.2e}")
+    if args.threads:
+        time_threads(once, minibatches, args.threads, args.rounds)
     env.close()
     return 0
 

@@ -268,8 +268,9 @@ def test_the_update_benchmark_times_both_ways_and_they_take_the_same_steps(capsy
     the weights still agree (the trunk run once is the same maths as the two-pass loss)."""
     bench = load_benchmark("ppo_update")
     bench.main(["--recipe", str(ROOT / "recipes" / "ppo_dynamic.py"), "--steps", "4", "--rounds", "1", "--set",
-                "body=fast", "num_envs=4", "frames_per_batch=64", "minibatch_size=16"])
+                "body=fast", "num_envs=4", "frames_per_batch=64", "minibatch_size=16", "--threads", "1", "2"])
     out = capsys.readouterr().out
     assert "trunk once (the library's)" in out and "ratio (once / twice)" in out
+    assert "trunk once, 2 torch threads" in out and torch.get_num_threads() == 1
     drift = float(out.rsplit("largest weight difference after 4 steps each: ", 1)[1].split()[0])
     assert drift < 1e-5
