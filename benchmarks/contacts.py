@@ -73,8 +73,8 @@ def main(argv=None) -> None:
         return handler_contacts(args)
     n = args.episodes
     run = load_run(args.run, args.checkpoint, body=args.body, **world_of(args.layout, n))
-    n = run.env.base_env.sim.num_envs
     sim = run.env.base_env.sim
+    n = sim.num_envs
     per_kind = {kind: np.zeros(n, dtype=int) for kind in CONTACT_KINDS}
     per_episode = np.zeros(n, dtype=int)
     distances, details = [], []
@@ -130,8 +130,8 @@ def handler_contacts(args) -> None:
     the handler's cell."""
     n = args.episodes
     run = load_run(args.run, args.checkpoint, body=args.body, handler=True, **world_of(args.layout, n))
-    n = run.env.base_env.sim.num_envs
     sim = run.env.base_env.sim
+    n = sim.num_envs
     per_episode, details = np.zeros(n, dtype=int), []
     for macro, td, finished in greedy_steps(run, n):
         hit = td["next", "handler_collision"].reshape(-1).numpy().astype(bool) & ~finished

@@ -73,10 +73,15 @@ def clip_ranges(raw: np.ndarray, max_range: float) -> np.ndarray:
     return np.where((raw < 0) | (raw > max_range), max_range, raw)
 
 
+def touched_by_sensor(counts: np.ndarray) -> np.ndarray:
+    """(B, S): which of S robot-vs-obstacle contact sensors found a contact during the macro; ``counts`` (B, T, S)
+    are their contact counts at each of T physics steps."""
+    return np.any(np.asarray(counts) > 0.5, axis=-2)
+
+
 def obstacle_contact(counts: np.ndarray) -> np.ndarray:
-    """Whether the robot touched an obstacle during the macro: ``counts`` (B, T, S) are the contact counts of
-    S robot-vs-obstacle sensors at each of T physics steps."""
-    return np.any(np.asarray(counts) > 0.5, axis=(-2, -1))
+    """Whether the robot touched an obstacle during the macro (any sensor of :func:`touched_by_sensor`)."""
+    return np.any(touched_by_sensor(counts), axis=-1)
 
 
 def detect_events(

@@ -30,7 +30,7 @@ from guidedog.envs.events import (
     egocentric,
     heading_from_quat,
     lidar_directions,
-    obstacle_contact,
+    touched_by_sensor,
     upright_from_quat,
 )
 from guidedog.envs.gait import Macro
@@ -468,9 +468,8 @@ class BatchedSimulator:
         with self._timed("physics rollout"):
             record = self.batch.rollout(self.steps_per_macro, control=control, record=("sensordata",))
         self.steps += 1
-        counts = record["sensordata"][:, :, idx.contact_rows]
-        self._touched = np.any(counts > 0.5, axis=1)
-        self._observe(np.arange(self.num_envs), obstacle_contact(counts), diverged=self._diverged(time_before),
+        self._touched = touched_by_sensor(record["sensordata"][:, :, idx.contact_rows])
+        self._observe(np.arange(self.num_envs), self._touched.any(axis=1), diverged=self._diverged(time_before),
                       record=record["sensordata"])
         return self.observation()
 
