@@ -4,6 +4,9 @@ Both bodies run in the same world code (``BatchedSimulator(body=...)``) on an op
 walls, playing the same random macro sequences. Per (previous macro, macro), the macro's forward displacement,
 lateral displacement and yaw change in the frame of its start are averaged.
 
+- the footprint (always): per bearing in the dog's frame (every 15 degrees), how far the body's contact geoms
+  reach from its centre (their support functions), the farthest over each of 300 random macros, averaged; the
+  quadruped's against the fast body's, within 2 cm at every bearing (the box is what the quadruped touches with).
 - ``--arcs``: the world with arcs (6 macros, ``GaitConfig(arcs=True)``): fits and checks the ``_ARC_*`` tables.
 - ``--fit``: prints the quadruped's means and standard deviations as the Python arrays ``_MEAN`` / ``_STD`` of
   ``guidedog/envs/fast_body.py`` (paste them there), and the contact tables ``_CONTACT_MEAN`` / ``_CONTACT_STD``:
@@ -31,11 +34,13 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # dm_control probes a GL backend on import
 
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import guidedog.envs as ge  # noqa: E402
 from guidedog.envs import GaitConfig, Layout, Macro  # noqa: E402
 from guidedog.envs.events import egocentric  # noqa: E402
+from guidedog.envs.robot import ROBOT_GEOM_GROUP  # noqa: E402
 
 OPEN_SIZE = 60  # cells of 0.5 m: a 30 m square, the robots start at its centre, 15 m from any wall
 RESULTS: list[bool] = []
@@ -100,6 +105,63 @@ def contact_moves(body: str, mazes_: list, sims: int, macros: int) -> np.ndarray
             rows.append(np.column_stack([previous, actions, touching, move_between(before, obs)]))
             previous, touching = actions, obs["collision"][:, 0].copy()
     return np.concatenate(rows)
+
+
+BEARINGS = np.deg2rad(np.arange(0, 360, 15))
+
+
+def reach(model, data, geoms: list[int], torso: int) -> np.ndarray:
+    """(bearings,) how far the ``geoms`` (spheres, capsules, cylinders, ellipsoids, boxes; each with its contact
+    margin) reach from the torso's centre along each bearing of :data:`BEARINGS` in the torso's frame, now: the
+    largest of their support functions."""
+    rotation = data.xmat[torso].reshape(3, 3)
+    directions = np.stack([np.cos(BEARINGS), np.sin(BEARINGS), np.zeros(len(BEARINGS))], axis=1) @ rotation.T
+    best = np.zeros(len(BEARINGS))
+    for g in geoms:
+        kind, size = int(model.geom_type[g]), model.geom_size[g]
+        local = directions @ data.geom_xmat[g].reshape(3, 3)  # the bearings in the geom's frame
+        if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+            extent = np.full(len(BEARINGS), size[0])
+        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            extent = np.abs(local[:, 2]) * size[1] + size[0]
+        elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            extent = np.abs(local[:, 2]) * size[1] + np.hypot(local[:, 0], local[:, 1]) * size[0]
+        elif kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+            extent = np.linalg.norm(local * size, axis=1)
+        elif kind == mujoco.mjtGeom.mjGEOM_BOX:
+            extent = np.abs(local) @ size
+        else:
+            raise ValueError(f"geom {g}: no reach for geom type {kind}")
+        centre = (data.geom_xpos[g] - data.xpos[torso]) @ directions.T
+        best = np.maximum(best, centre + extent + model.geom_margin[g])
+    return best
+
+
+def footprint(body: str, macros: int = 300, seed: int = 0) -> np.ndarray:
+    """(bearings,) the body's reach per bearing, the farthest over each random macro, averaged over ``macros``
+    of them on the open floor (the dm_control task, so every physics step is seen)."""
+    env = ge.load(open_floor(), seed=seed, body=body, **WORLD)
+    env.reset()
+    model, data = env.physics.model.ptr, env.physics.data.ptr
+    geoms = [g for g in range(model.ngeom) if model.geom_group[g] == ROBOT_GEOM_GROUP
+             and (model.geom_contype[g] or model.geom_conaffinity[g])]
+    torso = model.body(env.task._world.robot.root_body.full_identifier).id
+    seen: list[np.ndarray] = []
+    after_substep = env.task.after_substep
+
+    def record(physics, random_state):
+        seen.append(reach(model, data, geoms, torso))
+        after_substep(physics, random_state)
+
+    env.task.after_substep = record
+    rng = np.random.default_rng(seed)
+    per_macro = []
+    for _ in range(macros):
+        seen.clear()
+        if env.step(np.array(rng.integers(len(world_macros())))).last():
+            env.reset()
+        per_macro.append(np.max(seen, axis=0))
+    return np.mean(per_macro, axis=0)
 
 
 def grouped_stats(previous: np.ndarray, actions: np.ndarray, moves: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -183,6 +245,13 @@ def main(argv=None) -> int:
     names = ("_ARC_MEAN", "_ARC_STD", "_ARC_CONTACT_MEAN", "_ARC_CONTACT_STD") if args.arcs else (
         "_MEAN", "_STD", "_CONTACT_MEAN", "_CONTACT_STD")
 
+    print("footprint: reach [m] per bearing in the dog's frame, the farthest over a macro, mean of 300 random macros")
+    q_reach, f_reach = footprint("quadruped"), footprint("fast")
+    print("  bearing [deg] " + " ".join(f"{b:5.0f}" for b in np.rad2deg(BEARINGS)))
+    print("  quadruped     " + " ".join(f"{r:5.3f}" for r in q_reach))
+    print("  fast          " + " ".join(f"{r:5.3f}" for r in f_reach))
+    gap = np.abs(f_reach - q_reach).max()
+    report("footprint |fast - quadruped|, worst bearing", gap * 100, "cm", gap <= 0.02, "<= 2 cm")
     rng = np.random.default_rng(0)
     actions = rng.integers(0, len(world_macros()), size=(args.sims, args.macros))
     t0 = time.perf_counter()

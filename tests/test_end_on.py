@@ -1,5 +1,7 @@
 """end_on: training episodes that end at an event (a collision, the handler's collision), evaluations whole."""
 
+import csv
+
 import pytest
 import torch
 
@@ -49,3 +51,53 @@ def test_only_training_worlds_end_early():
     assert world_options(cfg, curriculum=False, training=True)["end_on"] == ("collision", "handler_collision")
     assert "end_on" not in world_options(cfg, curriculum=False, training=False)
     assert "end_on" not in world_options(PPOConfig(end_on=()), curriculum=False, training=True)  # off: the old options
+
+
+def test_the_switch_turns_end_on_off_and_on_per_step():
+    """With "end_on_active" False the world plays on past a collision as without end_on; True ends there."""
+    from guidedog.training.hooks import EndOnSwitch
+
+    actions = torch.randint(0, 4, (120, 8), generator=torch.Generator().manual_seed(0))
+    plain = _play(make_env("simple", num_envs=8, seed=0, body="fast"), actions)
+    switch = EndOnSwitch(False)
+    env = make_env("simple", num_envs=8, seed=0, body="fast", end_on=("collision",))
+    td, off = env.reset(), []
+    for a in actions:
+        td["action"] = a
+        td, after = env.step_and_maybe_reset(switch(td))
+        off.append(td["next"].select("collision", "terminated", "done").clone())
+        td = after
+    off = torch.stack(off)
+    assert plain["collision"].any() and torch.equal(off["terminated"], plain["terminated"])
+    switch.set(True)
+    td = env.reset()
+    ends = []
+    for a in actions:
+        td["action"] = a
+        td, after = env.step_and_maybe_reset(switch(td))
+        ends.append(td["next"].select("collision", "terminated").clone())
+        td = after
+    ends = torch.stack(ends)
+    assert ends["collision"].any() and (ends["terminated"] | ~ends["collision"]).all()
+
+
+def test_end_on_from_switches_on_at_its_frame_count(tmp_path):
+    """A run with end_on=[collision] from 512 frames on: before, training episodes play on past collisions (some
+    record several); after, every episode with a collision ended at it (exactly one)."""
+    from guidedog.training import train
+
+    train("ppo", layout="simple", body="fast", eval_body="same", num_envs=8, total_frames=1536, frames_per_batch=256,
+          minibatch_size=128, epochs=1, time_limit=60, eval_episodes=1, eval_every=0, progress=False, media=False,
+          end_on=("collision",), end_on_from=512, run_dir=str(tmp_path))
+    with open(tmp_path / "episodes.csv") as f:
+        records = list(csv.DictReader(f))
+    before = [int(r["collisions"]) for r in records if int(r["frames"]) <= 512]
+    after = [int(r["collisions"]) for r in records if int(r["frames"]) > 512 + 60 * 8]  # started after the switch
+    assert max(before) > 1 and after and max(after) <= 1 and max(after) == 1
+
+
+def test_end_on_from_needs_end_on():
+    with pytest.raises(ConfigError, match="'end_on_from' needs end_on"):
+        apply_overrides(PPOConfig(), ["end_on=[]", "end_on_from=1000"])
+    with pytest.raises(ConfigError, match="end_on_from"):
+        apply_overrides(PPOConfig(), ["end_on_from=-1"])

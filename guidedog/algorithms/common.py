@@ -113,6 +113,8 @@ class NavigationConfig(RunConfig):
                                          "with any of these events: collision | handler_collision (handler on) | "
                                          "near_miss (handler on); evaluations play whole episodes. Empty: off",
                                      choices=END_ON_EVENTS, legacy=())  # PPO's default differs; runs before: off
+    end_on_from: int = option(0, "end_on applies from this many training frames on (0: from the start); before, "
+                                 "training episodes play on past those events", minimum=0, legacy=0)
 
     def __post_init__(self):
         super().__post_init__()
@@ -134,6 +136,8 @@ class NavigationConfig(RunConfig):
         if weights and not handler.on:
             raise ConfigError(f"config key {weights[0]!r} needs handler=on")
         self.end_on = tuple(self.end_on)  # each one of END_ON_EVENTS: checked with the other choices
+        if self.end_on_from and not self.end_on:
+            raise ConfigError("config key 'end_on_from' needs end_on (the events that end a training episode)")
         for event in self.end_on:
             if event in HANDLER_EVENTS and not handler.on:
                 raise ConfigError(f"config key 'end_on': {event} needs handler=on")

@@ -19,6 +19,7 @@ from guidedog.envs.simulator import BatchedSimulator, Randomisation, ResetDistri
 
 _NOT_OBSERVATIONS = ("reward", "terminated", "truncated")
 RESET_PROBABILITY = "reset_probability"  # state key: the curriculum start probability, read at reset
+END_ON_ACTIVE = "end_on_active"  # input key (optional, (N, 1) bool): whether end_on ends episodes this step
 
 
 class GuideDogEnv(EnvBase):
@@ -35,7 +36,8 @@ class GuideDogEnv(EnvBase):
 
     ``end_on`` (bool event keys, e.g. ``("collision",)``): an episode also ends, terminated, at the first macro
     with any of them, so a learner pays for a collision with the rest of the episode (training worlds only:
-    ``world_options`` passes the ``end_on`` config key when training).
+    ``world_options`` passes the ``end_on`` config key when training). An input key "end_on_active" (bool
+    ``(N, 1)``, optional) switches it per step: a schedule's policy module writes it (``end_on_from``).
 
     State key "reset_probability" (float32 ``(N, 1)`` in [0, 1]): the probability that a sub-env's episode
     starts at a curriculum cell (the reset distribution's mode says which) instead of the fixed start. Every
@@ -155,6 +157,9 @@ class GuideDogEnv(EnvBase):
         values = self.sim.step(action.reshape(self.sim.num_envs).cpu().numpy())
         if self.end_on:  # the episode ends here, a termination (no bootstrap), the sub-env resets like any other
             hit = np.logical_or.reduce([values[event] for event in self.end_on])
+            active = tensordict.get(END_ON_ACTIVE, None)  # absent: always on; a schedule writes it (end_on_from)
+            if active is not None:
+                hit = hit & active.reshape(hit.shape).cpu().numpy().astype(bool)
             values = {**values, "terminated": values["terminated"] | hit, "truncated": values["truncated"] & ~hit}
         return self._to_tensordict(values, with_reward=True)
 
@@ -181,4 +186,5 @@ def make_env(layout: str | Layout = "simple", num_envs: int = 1, seed: int | Non
     return GuideDogEnv(layout, num_envs=num_envs, seed=seed, **options)
 
 
-__all__ = ["EVENT_KEYS", "RESET_PROBABILITY", "GuideDogEnv", "Randomisation", "ResetDistribution", "make_env"]
+__all__ = ["END_ON_ACTIVE", "EVENT_KEYS", "RESET_PROBABILITY", "GuideDogEnv", "Randomisation", "ResetDistribution",
+           "make_env"]

@@ -27,6 +27,8 @@ from guidedog.training.envs import EVAL_SEED_OFFSET, build_env, uses_curriculum
 from guidedog.training.hooks import (
     CheckpointHook,
     CurriculumHook,
+    EndOnHook,
+    EndOnSwitch,
     EvaluationHook,
     Hook,
     LoggerHook,
@@ -106,10 +108,10 @@ def make_trainer(cfg, algorithm: Algorithm | None = None, hooks: Sequence[Hook] 
 def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
              user_hooks: Sequence[Hook] = ()) -> Trainer:
     """The library's trainer for an algorithm's ``parts`` (of ``family``) trained on ``env``, with the standard
-    hooks (curriculum, records, progress, evaluation, ``user_hooks``, checkpoint, logger, summary); restored from
-    the folder's checkpoint when ``cfg.resume``. ``world(num_envs, seed, curriculum, training=False)`` builds the
-    env with its transforms: the evaluation and media envs, and (picklable) the workers' envs when
-    ``cfg.num_workers > 1`` or the Ray actors' envs when ``cfg.collector == "ray"``."""
+    hooks (curriculum, end_on's switch, records, progress, evaluation, ``user_hooks``, checkpoint, logger,
+    summary); restored from the folder's checkpoint when ``cfg.resume``. ``world(num_envs, seed, curriculum,
+    training=False)`` builds the env with its transforms: the evaluation and media envs, and (picklable) the
+    workers' envs when ``cfg.num_workers > 1`` or the Ray actors' envs when ``cfg.collector == "ray"``."""
     if parts.frames_per_batch % cfg.num_envs:
         raise ConfigError(f"frames_per_batch ({parts.frames_per_batch}) must be a multiple of num_envs "
                           f"({cfg.num_envs})")
@@ -121,6 +123,10 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
         reset_probability = ResetProbability(curriculum_probability(cfg, 0))
         policy = TensorDictSequential(reset_probability, parts.policy)
         hooks.append(CurriculumHook(reset_probability, functools.partial(curriculum_probability, cfg)))
+    if getattr(cfg, "end_on", ()) and getattr(cfg, "end_on_from", 0) > 0:
+        switch = EndOnSwitch(False)
+        policy = TensorDictSequential(switch, policy)
+        hooks.append(EndOnHook(switch, cfg.end_on_from))
     route_length = layout.shortest_path_length()
     info = {"algorithm": cfg.algorithm, "layout": layout.name, "seed": cfg.seed}
     media_env = functools.partial(world, 1, cfg.seed + EVAL_SEED_OFFSET, False) if cfg.media else None

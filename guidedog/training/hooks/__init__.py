@@ -2,6 +2,7 @@
 
 from guidedog.training.hooks.checkpoint import CheckpointHook
 from guidedog.training.hooks.curriculum import RESET_PROBABILITY, CurriculumHook, ResetProbability
+from guidedog.training.hooks.end_on import EndOnHook, EndOnSwitch
 from guidedog.training.hooks.evaluation import EvaluationHook
 from guidedog.training.hooks.logger import LoggerHook
 from guidedog.training.hooks.progress import ProgressHook
@@ -9,5 +10,5 @@ from guidedog.training.hooks.records import RecordsHook
 from guidedog.training.hooks.summary import SummaryHook, format_summary
 from guidedog.training.trainer import Hook
 
-__all__ = ["RESET_PROBABILITY", "CheckpointHook", "CurriculumHook", "EvaluationHook", "Hook", "LoggerHook",
-           "ProgressHook", "RecordsHook", "ResetProbability", "SummaryHook", "format_summary"]
+__all__ = ["RESET_PROBABILITY", "CheckpointHook", "CurriculumHook", "EndOnHook", "EndOnSwitch", "EvaluationHook",
+           "Hook", "LoggerHook", "ProgressHook", "RecordsHook", "ResetProbability", "SummaryHook", "format_summary"]
