@@ -11,7 +11,8 @@ macros that turn while they walk, so it lines up with the route hint without sto
 DQN's (progress 2 a metre, 0.1 a macro, a collision 0.5) and the learner as big as recipes/dqn_generalise.py's
 (a 256 x 256 trunk; 8 epochs of 1024-frame minibatches, 64 gradient steps a batch): ppo_dynamic's small net and 16
 steps a batch scored 87% / 50% on the held-out mazes, this 100% / 84% (seed 0, docs/generalisation.md).
-Periodic evaluations are zero-shot, on the built-in `dynamic` map. The fast body's batches want larger PPO
+Over its last million frames a training episode ends at its first collision (`end_on_from`). Periodic evaluations
+are zero-shot, on the built-in `dynamic` map. The fast body's batches want larger PPO
 batches (benchmarks/train_throughput.py --body fast).
 """
 
@@ -33,7 +34,10 @@ DEFAULTS = dict(
     frames_per_batch=8192, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
     lr_end=0.0,  # measured so (docs/generalisation.md); ppo's default now ends at 1e-4
     update_threads=2,  # the gradient steps on both cores while the env waits (docs/generalisation.md)
-    end_on=(),  # and without ppo's end-at-a-collision default
+    # ppo's end-at-a-collision default for the last third only: from the start it never learns what to do after a
+    # collision; late, it touches fewer of the pedestrians that wait for it. Held-out collision-free success on the
+    # quadruped, seeds 0-2: 82 / 73 / 82% -> 87 / 80 / 82% (docs/generalisation.md)
+    end_on=("collision",), end_on_from=2_000_000,
 )
 
 if __name__ == "__main__":
