@@ -145,7 +145,7 @@ def footprint(body: str, macros: int = 300, seed: int = 0) -> np.ndarray:
     model, data = env.physics.model.ptr, env.physics.data.ptr
     geoms = [g for g in range(model.ngeom) if model.geom_group[g] == ROBOT_GEOM_GROUP
              and (model.geom_contype[g] or model.geom_conaffinity[g])]
-    torso = model.body(env.task._world.robot.root_body.full_identifier).id
+    torso = model.body(env.task.world.robot.root_body.full_identifier).id
     seen: list[np.ndarray] = []
     after_substep = env.task.after_substep
 
