@@ -101,3 +101,18 @@ def test_end_on_from_needs_end_on():
         apply_overrides(PPOConfig(), ["end_on=[]", "end_on_from=1000"])
     with pytest.raises(ConfigError, match="end_on_from"):
         apply_overrides(PPOConfig(), ["end_on_from=-1"])
+
+
+def test_end_on_from_reaches_collector_worker_processes(tmp_path):
+    """The same switch under a MultiSyncCollector with 2 workers: their env copies end episodes at a collision only
+    after it, so the switch reached them with the policy's weights."""
+    from guidedog.training import train
+
+    train("q", layout="simple", body="fast", eval_body="same", num_envs=2, num_workers=2, total_frames=1024,
+          time_limit=40, eval_episodes=1, eval_every=0, progress=False, media=False, end_on=("collision",),
+          end_on_from=384, run_dir=str(tmp_path))
+    with open(tmp_path / "episodes.csv") as f:
+        records = list(csv.DictReader(f))
+    before = [int(r["collisions"]) for r in records if int(r["frames"]) <= 384]
+    after = [int(r["collisions"]) for r in records if int(r["frames"]) > 384 + 40 * 2 * 2]
+    assert max(before) > 1 and after and max(after) == 1
