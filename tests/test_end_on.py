@@ -11,13 +11,13 @@ from guidedog.envs import make_env
 from guidedog.training.envs import world_options
 
 
-def _play(env, actions):
+def _play(env, actions, module=None):
     """Step ``env`` with the given (T, N) macro indices, sub-envs reset as they end (TorchRL's auto-reset): the
-    per-step events and done flags."""
+    per-step events and done flags. ``module`` (e.g. an :class:`EndOnSwitch`) writes its keys before each step."""
     td, out = env.reset(), []
     for a in actions:
         td["action"] = a
-        td, after = env.step_and_maybe_reset(td)
+        td, after = env.step_and_maybe_reset(td if module is None else module(td))
         out.append(td["next"].select("collision", "terminated", "truncated", "done").clone())
         td = after
     return torch.stack(out)
@@ -61,23 +61,10 @@ def test_the_switch_turns_end_on_off_and_on_per_step():
     plain = _play(make_env("simple", num_envs=8, seed=0, body="fast"), actions)
     switch = EndOnSwitch(False)
     env = make_env("simple", num_envs=8, seed=0, body="fast", end_on=("collision",))
-    td, off = env.reset(), []
-    for a in actions:
-        td["action"] = a
-        td, after = env.step_and_maybe_reset(switch(td))
-        off.append(td["next"].select("collision", "terminated", "done").clone())
-        td = after
-    off = torch.stack(off)
+    off = _play(env, actions, switch)
     assert plain["collision"].any() and torch.equal(off["terminated"], plain["terminated"])
     switch.set(True)
-    td = env.reset()
-    ends = []
-    for a in actions:
-        td["action"] = a
-        td, after = env.step_and_maybe_reset(switch(td))
-        ends.append(td["next"].select("collision", "terminated").clone())
-        td = after
-    ends = torch.stack(ends)
+    ends = _play(env, actions, switch)
     assert ends["collision"].any() and (ends["terminated"] | ~ends["collision"]).all()
 
 
@@ -93,7 +80,7 @@ def test_end_on_from_switches_on_at_its_frame_count(tmp_path):
         records = list(csv.DictReader(f))
     before = [int(r["collisions"]) for r in records if int(r["frames"]) <= 512]
     after = [int(r["collisions"]) for r in records if int(r["frames"]) > 512 + 60 * 8]  # started after the switch
-    assert max(before) > 1 and after and max(after) <= 1 and max(after) == 1
+    assert max(before) > 1 and after and max(after) == 1
 
 
 def test_end_on_from_needs_end_on():

@@ -123,7 +123,7 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
         reset_probability = ResetProbability(curriculum_probability(cfg, 0))
         policy = TensorDictSequential(reset_probability, parts.policy)
         hooks.append(CurriculumHook(reset_probability, functools.partial(curriculum_probability, cfg)))
-    if getattr(cfg, "end_on", ()) and getattr(cfg, "end_on_from", 0) > 0:
+    if getattr(cfg, "end_on_from", 0) > 0:  # the config refuses it without end_on
         switch = EndOnSwitch(False)
         policy = TensorDictSequential(switch, policy)
         hooks.append(EndOnHook(switch, cfg.end_on_from))
