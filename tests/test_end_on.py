@@ -103,3 +103,22 @@ def test_end_on_from_reaches_collector_worker_processes(tmp_path):
     before = [int(r["collisions"]) for r in records if int(r["frames"]) <= 384]
     after = [int(r["collisions"]) for r in records if int(r["frames"]) > 384 + 40 * 2 * 2]
     assert max(before) > 1 and after and max(after) == 1
+
+
+def test_a_run_resumed_past_end_on_from_ends_episodes_from_its_first_batch(tmp_path):
+    """The switch is not in the checkpoint: the hook sets it from the restored frame count on start. A run stopped
+    at 768 frames with end_on_from=512 and resumed to 1536 logs the switch on at every batch after the resume, and
+    its episodes (all started after it: the envs are new) record at most one collision."""
+    from guidedog.training import train
+
+    kwargs = dict(layout="simple", body="fast", eval_body="same", num_envs=8, frames_per_batch=256,
+                  minibatch_size=128, epochs=1, time_limit=60, eval_episodes=1, eval_every=0, progress=False,
+                  media=False)
+    train("ppo", total_frames=768, end_on=("collision",), end_on_from=512, run_dir=str(tmp_path), **kwargs)
+    train("ppo", resume=str(tmp_path), total_frames=1536, progress=False)
+    with open(tmp_path / "metrics" / "scalars" / "train" / "end_on_active.csv") as f:
+        active = {int(frames): float(value) for frames, value in csv.reader(f)}
+    assert [active[f] for f in (256, 512, 768, 1024, 1280, 1536)] == [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    with open(tmp_path / "episodes.csv") as f:
+        after = [int(r["collisions"]) for r in csv.DictReader(f) if int(r["frames"]) > 768]
+    assert after and max(after) <= 1
