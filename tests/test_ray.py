@@ -30,7 +30,7 @@ from guidedog.collectors import make_collector
 from guidedog.config import ConfigError, RunConfig
 from guidedog.envs import resolve_layout
 from guidedog.training.envs import build_env
-from guidedog.training.hooks import ResetProbability
+from guidedog.training.hooks import EndOnSwitch, ResetProbability
 
 HAS_RAY = __import__("importlib").util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAS_RAY, reason="Ray is not installed (pip install -e .[ray])")
@@ -146,9 +146,10 @@ def _set_greedy_action(qnet: torch.nn.Module, action: int) -> None:
 
 
 @needs_ray
-def test_ray_collector_pushes_weights_and_curriculum_to_every_actor(local_ray):
+def test_ray_collector_pushes_weights_and_scheduled_inputs_to_every_actor(local_ray):
     """TorchRL issue #3587's check: zero the policy's weights (here: greedy action fixed by the last bias) and
-    every Ray actor's next batch acts accordingly; the reset probability, a buffer of the policy, arrives too."""
+    every Ray actor's next batch acts accordingly; the scheduled inputs (the curriculum's reset probability and
+    end_on_from's switch, buffers of the policy) arrive too."""
     algorithm = get_algorithm("dqn")
     cfg = algorithm.default_config()
     cfg = dataclasses.replace(cfg, num_envs=2, time_limit=5)
@@ -156,22 +157,24 @@ def test_ray_collector_pushes_weights_and_curriculum_to_every_actor(local_ray):
     env = world()
     parts = algorithm.build(cfg, env)
     env.close()
-    reset_probability = ResetProbability(0.0)
-    policy = TensorDictSequential(reset_probability, parts.greedy)
+    reset_probability, switch = ResetProbability(0.0), EndOnSwitch(False)
+    policy = TensorDictSequential(switch, reset_probability, parts.greedy)
     qnet = parts.greedy[0]
     collector = make_collector(world, policy, frames_per_batch=16, collector="ray", num_collectors=2,
                                exploration_type=ExplorationType.DETERMINISTIC)
     try:
         batches = iter(collector)
-        for action, probability in ((1, 0.25), (2, 0.75)):
+        for action, probability, active in ((1, 0.25, True), (2, 0.75, False)):
             _set_greedy_action(qnet, action)
             reset_probability.set(probability)
+            switch.set(active)
             collector.update_policy_weights_()
             batch = next(batches)
             assert batch.shape[:2] == (2, 2) and batch.numel() == 16  # [actors, robots, time]
             for actor in range(2):
                 assert (batch[actor]["action"] == action).all(), (actor, batch[actor]["action"])
                 assert torch.allclose(batch[actor]["reset_probability"], torch.tensor(probability))
+                assert (batch[actor]["end_on_active"] == active).all()
     finally:
         collector.shutdown()
 
