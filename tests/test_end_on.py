@@ -23,6 +23,14 @@ def _play(env, actions, module=None):
     return torch.stack(out)
 
 
+def _collisions(run_dir, after=None, upto=None) -> list[int]:
+    """The collisions of each training episode in ``run_dir``'s episodes.csv recorded at more than ``after`` and
+    at most ``upto`` frames."""
+    with open(run_dir / "episodes.csv") as f:
+        return [int(r["collisions"]) for r in csv.DictReader(f)
+                if (after is None or int(r["frames"]) > after) and (upto is None or int(r["frames"]) <= upto)]
+
+
 def test_an_episode_ends_at_its_first_collision_only_with_end_on():
     actions = torch.randint(0, 4, (120, 8), generator=torch.Generator().manual_seed(0))
     plain = _play(make_env("simple", num_envs=8, seed=0, body="fast"), actions)
@@ -76,10 +84,8 @@ def test_end_on_from_switches_on_at_its_frame_count(tmp_path):
     train("ppo", layout="simple", body="fast", eval_body="same", num_envs=8, total_frames=1536, frames_per_batch=256,
           minibatch_size=128, epochs=1, time_limit=60, eval_episodes=1, eval_every=0, progress=False, media=False,
           end_on=("collision",), end_on_from=512, run_dir=str(tmp_path))
-    with open(tmp_path / "episodes.csv") as f:
-        records = list(csv.DictReader(f))
-    before = [int(r["collisions"]) for r in records if int(r["frames"]) <= 512]
-    after = [int(r["collisions"]) for r in records if int(r["frames"]) > 512 + 60 * 8]  # started after the switch
+    before = _collisions(tmp_path, upto=512)
+    after = _collisions(tmp_path, after=512 + 60 * 8)  # started after the switch
     assert max(before) > 1 and after and max(after) == 1
 
 
@@ -98,10 +104,8 @@ def test_end_on_from_reaches_collector_worker_processes(tmp_path):
     train("q", layout="simple", body="fast", eval_body="same", num_envs=2, num_workers=2, total_frames=1024,
           time_limit=40, eval_episodes=1, eval_every=0, progress=False, media=False, end_on=("collision",),
           end_on_from=384, run_dir=str(tmp_path))
-    with open(tmp_path / "episodes.csv") as f:
-        records = list(csv.DictReader(f))
-    before = [int(r["collisions"]) for r in records if int(r["frames"]) <= 384]
-    after = [int(r["collisions"]) for r in records if int(r["frames"]) > 384 + 40 * 2 * 2]
+    before = _collisions(tmp_path, upto=384)
+    after = _collisions(tmp_path, after=384 + 40 * 2 * 2)
     assert max(before) > 1 and after and max(after) == 1
 
 
@@ -119,6 +123,5 @@ def test_a_run_resumed_past_end_on_from_ends_episodes_from_its_first_batch(tmp_p
     with open(tmp_path / "metrics" / "scalars" / "train" / "end_on_active.csv") as f:
         active = {int(frames): float(value) for frames, value in csv.reader(f)}
     assert [active[f] for f in (256, 512, 768, 1024, 1280, 1536)] == [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-    with open(tmp_path / "episodes.csv") as f:
-        after = [int(r["collisions"]) for r in csv.DictReader(f) if int(r["frames"]) > 768]
+    after = _collisions(tmp_path, after=768)
     assert after and max(after) <= 1
