@@ -5,15 +5,15 @@ step aside, on the fast body, reading the route hint; scored on the held-out set
     guidedog eval runs/ppo_mazes1000_s0_fast layout=heldout_dynamic episodes=100 body=quadruped
 
 The same PPO as recipes/ppo_dynamic.py (the library's build), with other defaults: each of the 256 sub-envs walks
-its own maze of 1000 from the training stream (never a held-out one), a new maze every episode, a random goal
-3 m or more from its start (the held-out sets' are 6 m or more), three pedestrian loops a maze (as many as
-`heldout_dynamic`'s), and the arcs (two macros that turn while they walk, so it lines up with the route hint
-without stopping: 6 actions). The reward is DQN's (progress 2 a metre, 0.1 a macro, a collision 0.5) and the
-learner as big as recipes/dqn_generalise.py's (a 256 x 256 trunk; 8 epochs of 1024-frame minibatches, 64 gradient steps a batch): ppo_dynamic's small net and 16
-steps a batch scored 87% / 50% on the held-out mazes, this 100% / 84% (seed 0, docs/generalisation.md).
-Over its last million frames a training episode ends at its first collision (`end_on_from`). Periodic evaluations
-are zero-shot, on the built-in `dynamic` map. The fast body's batches want larger PPO
-batches (benchmarks/train_throughput.py --body fast).
+its own maze of 1000 from the training stream (never a held-out one), a new maze every episode, a random goal 3 m or
+more from its start (the held-out sets' are 6 m or more), three pedestrian loops a maze (as many as
+`heldout_dynamic`'s), and the arcs (two macros that turn while they walk, so it lines up with the route hint without
+stopping: 6 actions). The reward is DQN's (progress 2 a metre, 0.1 a macro, a collision 0.5) and the learner as big
+as recipes/dqn_generalise.py's (a 256 x 256 trunk; 8 epochs of 1024-frame minibatches, 64 gradient steps a batch):
+ppo_dynamic's small net and 16 steps a batch scored 87% / 50% on the held-out mazes, this 100% / 84% (seed 0,
+docs/generalisation.md). Over its last million frames a training episode ends at its first collision
+(`end_on_from`). Periodic evaluations are zero-shot, on the built-in `dynamic` map. The fast body's batches want
+larger PPO batches (benchmarks/train_throughput.py --body fast).
 """
 
 import sys
