@@ -263,7 +263,8 @@ class BatchedSimulator:
         idx = self.index
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         for i in ids:
-            maze = self._draw_maze(i)  # first: a maze's own routes make the draws below
+            # first: a maze's own routes make the draws below (a random goal replaces its goal's episode next)
+            maze = self._draw_maze(i, own_goal=dist.goal != "random")
             if self.world.wall_pool:
                 positions, targets, speeds = self.routes.sample_world(i, self.rngs[i])
                 walking = int(self.routes.counts[i])
@@ -355,8 +356,9 @@ class BatchedSimulator:
             self._goal_candidates[id(maze)] = np.array(cells, dtype=np.int64)
         return self._goal_candidates[id(maze)]
 
-    def _draw_maze(self, i: int) -> Layout:
-        """The maze sub-env ``i`` runs next: the same one until ``layout_every`` episodes ran on it."""
+    def _draw_maze(self, i: int, own_goal: bool = True) -> Layout:
+        """The maze sub-env ``i`` runs next: the same one until ``layout_every`` episodes ran on it (``own_goal``:
+        see :meth:`_switch`)."""
         current = self.episode_layouts[i].maze
         if self.mazes is None:
             return current
@@ -364,7 +366,7 @@ class BatchedSimulator:
             self.episodes_on_layout[i] += 1
             return current
         maze = self.mazes.draw(self.rngs[i])
-        self._switch(i, maze)
+        self._switch(i, maze, own_goal)
         self.episodes_on_layout[i] = 1
         return maze
 
@@ -377,14 +379,19 @@ class BatchedSimulator:
         self._switch(i, self.mazes.checked(maze))
         self.episodes_on_layout[i] = 0
 
-    def _switch(self, i: int, maze: Layout) -> None:
+    def _switch(self, i: int, maze: Layout, own_goal: bool = True) -> None:
+        """Sub-env ``i``'s walls and pedestrians become ``maze``'s and, with ``own_goal``, its episode the maze's
+        own goal. Without it the caller sets the episode next (a random goal): building the own goal's distance map,
+        A* route and route hints only to replace them took about a sixth of a random-goal reset (old/new, measured
+        in turns: 16.1/13.3 and 13.7/11.9 ms an episode, 256 sub-envs of 1000 mazes)."""
         self.routes.set_world(i, maze)
         switch_pool({f: v[i] for f, v in self._pool_fields.items()}, self.index, maze, self.routes.active[i])
         if self.routes.count:
             idx = self.index
             self._qpos[i, idx.ped_qpos], self.ped_targets[i], self.ped_speeds[i] = self.routes.placed(i)
             self._qvel[i, idx.ped_qvel] = 0.0
-        self._set_episode(i, self._episode_layout(maze, maze.goal))
+        if own_goal:
+            self._set_episode(i, self._episode_layout(maze, maze.goal))
 
     def _set_episode(self, i: int, episode: EpisodeLayout) -> None:
         """Sub-env ``i`` runs ``episode`` (a maze and a goal): its goal, the start's distance to it, and its
