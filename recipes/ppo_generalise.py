@@ -34,7 +34,10 @@ DEFAULTS = dict(
     # trunk, 8 epochs of 1024-frame minibatches (64 gradient steps a batch, not 16). Held-out, seed 0, quadruped:
     # 87/50 -> 100/84 (docs/generalisation.md)
     progress_scale=2.0, step_cost=0.1, collision_reward=-0.5, shared=(256, 256), epochs=8, minibatch_size=1024,
-    frames_per_batch=8192, total_frames=3_000_000, eval_every=500_000, eval_episodes=10,
+    frames_per_batch=8192, total_frames=3_000_000, eval_episodes=10,
+    # three zero-shot evaluations on `dynamic` (at 1M, 2M, 3M frames), not six: each cost 7-27 s of wall time
+    # (runs/gen_p3 logs), and how often they run changes nothing the run learns (tests/test_training.py)
+    eval_every=1_000_000,
     lr_end=0.0,  # measured so (docs/generalisation.md); ppo's default now ends at 1e-4
     update_threads=2,  # the gradient steps on both cores while the env waits (docs/generalisation.md)
     # ppo's end-at-a-collision default for the last third only: from the start it never learns what to do after a

@@ -334,6 +334,24 @@ def test_a_run_stopped_halfway_and_resumed_equals_the_unbroken_run(algo, tmp_pat
     assert_same_modules(tmp_path / "whole", tmp_path / "split")
 
 
+@pytest.mark.parametrize("algo", ["ppo", "dqn"])
+def test_periodic_evaluations_leave_training_unchanged(algo, tmp_path):
+    """Evaluations walk their own env from their own seed: how often they run changes nothing the run learns, so a
+    recipe may evaluate less often to save wall time without retraining to know it."""
+    extra = {"dqn": dict(frames_per_batch=32, learning_starts=64, batch_size=32, replay_size=1000),
+             "ppo": dict(frames_per_batch=64, minibatch_size=32, epochs=1)}[algo]
+    common = dict(layout="dynamic", num_envs=4, time_limit=20, train_time_limit=10, eval_episodes=2, progress=False,
+                  media=False, total_frames=256, **extra)
+    train(algo, run_dir=str(tmp_path / "often"), eval_every=64, **common)
+    train(algo, run_dir=str(tmp_path / "end"), eval_every=0, **common)
+    assert len(rows(tmp_path / "often" / "evaluations.csv")) > len(rows(tmp_path / "end" / "evaluations.csv"))
+    drop = {"wall_seconds"}
+    often, end = rows(tmp_path / "often" / "episodes.csv"), rows(tmp_path / "end" / "episodes.csv")
+    assert often and [{k: v for k, v in r.items() if k not in drop} for r in often] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in end]
+    assert_same_modules(tmp_path / "often", tmp_path / "end")
+
+
 def test_world_options_of_the_config_reach_the_training_and_evaluation_envs(tmp_path):
     seen = {}
 
