@@ -329,3 +329,14 @@ def test_residual_reads_the_local_keys_the_flat_observation_scaled():
     assert env.observation_spec[LOCAL_OBSERVATION].shape[-1] == 36 + 1
     with pytest.raises(ValueError, match="local"):
         local_keys(HybridQConfig(observation_keys=("gps", "heading")))
+
+
+@pytest.mark.parametrize("override", ["visit_steps=true", "consistent=true", "action_gap=0.5"])
+def test_tabular_update_rules_the_hybrid_loss_does_not_apply_are_refused(override):
+    """HybridQConfig inherits tabular q's keys; one its loss would ignore is a one-line error, not a silent no-op."""
+    from guidedog.config import ConfigError, apply_overrides
+
+    key = override.split("=")[0]
+    assert getattr(apply_overrides(get_algorithm("q").config_cls(), [override]), key)  # tabular q takes it
+    with pytest.raises(ConfigError, match=f"config key '{key}'.*only tabular q takes it"):
+        apply_overrides(HybridQConfig(), [override])

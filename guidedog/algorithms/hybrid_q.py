@@ -64,6 +64,11 @@ class HybridQConfig(QConfig):
         if self.n_steps != 1:
             raise ConfigError("config key 'n_steps': hybrid_q's loss bootstraps one step ahead; only tabular q takes "
                               "n-step targets")
+        # the table's own update rules, which HybridQLoss (one TD target for table and residual) does not apply
+        for key in ("visit_steps", "consistent", "action_gap"):
+            if getattr(self, key):
+                raise ConfigError(f"config key {key!r}: a tabular q update rule that hybrid_q's loss does not "
+                                  "apply; only tabular q takes it")
 
 
 PLACE_FEATURES = ("gps", "heading", "goal_vector")  # what the grid state already encodes
