@@ -263,8 +263,7 @@ class BatchedSimulator:
         idx = self.index
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         for i in ids:
-            # first: a maze's own routes make the draws below (a random goal replaces its goal's episode next)
-            maze = self._draw_maze(i, own_goal=dist.goal != "random")
+            maze = self._draw_maze(i)  # first: a maze's own routes make the draws below
             if self.world.wall_pool:
                 positions, targets, speeds = self.routes.sample_world(i, self.rngs[i])
                 walking = int(self.routes.counts[i])
@@ -356,9 +355,9 @@ class BatchedSimulator:
             self._goal_candidates[id(maze)] = np.array(cells, dtype=np.int64)
         return self._goal_candidates[id(maze)]
 
-    def _draw_maze(self, i: int, own_goal: bool = True) -> Layout:
-        """The maze sub-env ``i`` runs next: the same one until ``layout_every`` episodes ran on it (``own_goal``:
-        see :meth:`_switch`)."""
+    def _draw_maze(self, i: int) -> Layout:
+        """The maze sub-env ``i`` runs next: the same one until ``layout_every`` episodes ran on it. A new maze's
+        episode (its goal or a random one) is left to :meth:`reset`, which sets it next."""
         current = self.episode_layouts[i].maze
         if self.mazes is None:
             return current
@@ -366,7 +365,7 @@ class BatchedSimulator:
             self.episodes_on_layout[i] += 1
             return current
         maze = self.mazes.draw(self.rngs[i])
-        self._switch(i, maze, own_goal)
+        self._switch(i, maze, own_goal=False)
         self.episodes_on_layout[i] = 1
         return maze
 
@@ -381,9 +380,10 @@ class BatchedSimulator:
 
     def _switch(self, i: int, maze: Layout, own_goal: bool = True) -> None:
         """Sub-env ``i``'s walls and pedestrians become ``maze``'s and, with ``own_goal``, its episode the maze's
-        own goal. Without it the caller sets the episode next (a random goal): building the own goal's distance map,
-        A* route and route hints only to replace them took about a sixth of a random-goal reset (old/new, measured
-        in turns: 16.1/13.3 and 13.7/11.9 ms an episode, 256 sub-envs of 1000 mazes)."""
+        own goal. Without it the caller sets the episode next (reset: a random goal, or the maze's own): building the
+        own goal's distance map, A* route and route hints there only to replace them took about a sixth of a
+        random-goal reset (old/new, measured in turns: 16.1/13.3 and 13.7/11.9 ms an episode, 256 sub-envs of 1000
+        mazes)."""
         self.routes.set_world(i, maze)
         switch_pool({f: v[i] for f, v in self._pool_fields.items()}, self.index, maze, self.routes.active[i])
         if self.routes.count:
