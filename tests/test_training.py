@@ -302,6 +302,16 @@ def test_the_curriculum_reaches_collector_worker_processes(tmp_path):
     assert len(early) > 3 and late == {fixed}
 
 
+# batches and minibatches small enough for a 256-frame run to update several times
+TINY_LEARNERS = {"dqn": dict(frames_per_batch=32, learning_starts=64, batch_size=32, replay_size=1000),
+                 "ppo": dict(frames_per_batch=64, minibatch_size=32, epochs=1)}
+
+
+def timeless_rows(path):
+    """A records file's rows without their wall_seconds: what two runs that computed the same must agree on."""
+    return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in rows(path)]
+
+
 class StopAt(Hook):
     name = "stop_at_frames"
 
@@ -317,20 +327,15 @@ class StopAt(Hook):
 def test_a_run_stopped_halfway_and_resumed_equals_the_unbroken_run(algo, tmp_path):
     """Bit for bit: the checkpoint holds modules, optimisers, replay, every RNG, every sub-env's physics,
     pedestrians and streams, the collector's carried tensordict, schedules and counters."""
-    extra = {"dqn": dict(frames_per_batch=32, learning_starts=64, batch_size=32, replay_size=1000),
-             "ppo": dict(frames_per_batch=64, minibatch_size=32, epochs=1)}.get(algo, {})
     common = dict(layout="dynamic", num_envs=4, time_limit=20, train_time_limit=10, eval_episodes=2, progress=False,
                   media=False, total_frames=256, eval_every=128, curriculum_start=0.9, curriculum_end=0.1,
-                  curriculum_frames=256, **extra)
+                  curriculum_frames=256, **TINY_LEARNERS.get(algo, {}))
     train(algo, run_dir=str(tmp_path / "whole"), **common)
     train(algo, run_dir=str(tmp_path / "split"), hooks=[StopAt(128)], **common)
     assert load_checkpoint(tmp_path / "split")["counters"]["frames"] == 128
     train(algo, resume=str(tmp_path / "split"), progress=False)
     for name in ("episodes.csv", "evaluations.csv"):
-        whole, split = rows(tmp_path / "whole" / name), rows(tmp_path / "split" / name)
-        drop = {"wall_seconds"}
-        assert [{k: v for k, v in r.items() if k not in drop} for r in whole] == \
-               [{k: v for k, v in r.items() if k not in drop} for r in split], name
+        assert timeless_rows(tmp_path / "whole" / name) == timeless_rows(tmp_path / "split" / name), name
     assert_same_modules(tmp_path / "whole", tmp_path / "split")
 
 
@@ -338,17 +343,13 @@ def test_a_run_stopped_halfway_and_resumed_equals_the_unbroken_run(algo, tmp_pat
 def test_periodic_evaluations_leave_training_unchanged(algo, tmp_path):
     """Evaluations walk their own env from their own seed: how often they run changes nothing the run learns, so a
     recipe may evaluate less often to save wall time without retraining to know it."""
-    extra = {"dqn": dict(frames_per_batch=32, learning_starts=64, batch_size=32, replay_size=1000),
-             "ppo": dict(frames_per_batch=64, minibatch_size=32, epochs=1)}[algo]
     common = dict(layout="dynamic", num_envs=4, time_limit=20, train_time_limit=10, eval_episodes=2, progress=False,
-                  media=False, total_frames=256, **extra)
+                  media=False, total_frames=256, **TINY_LEARNERS[algo])
     train(algo, run_dir=str(tmp_path / "often"), eval_every=64, **common)
     train(algo, run_dir=str(tmp_path / "end"), eval_every=0, **common)
     assert len(rows(tmp_path / "often" / "evaluations.csv")) > len(rows(tmp_path / "end" / "evaluations.csv"))
-    drop = {"wall_seconds"}
-    often, end = rows(tmp_path / "often" / "episodes.csv"), rows(tmp_path / "end" / "episodes.csv")
-    assert often and [{k: v for k, v in r.items() if k not in drop} for r in often] == \
-        [{k: v for k, v in r.items() if k not in drop} for r in end]
+    often = timeless_rows(tmp_path / "often" / "episodes.csv")
+    assert often and often == timeless_rows(tmp_path / "end" / "episodes.csv")
     assert_same_modules(tmp_path / "often", tmp_path / "end")
 
 
