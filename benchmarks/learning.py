@@ -3,12 +3,13 @@
     python benchmarks/learning.py [algorithms=[ppo,dqn,q,hybrid_q]] [layouts=[simple,dynamic]] [seeds=5]
                                   [workers=1] [episodes=100] [last_evals=5] [out=runs/learning] [train=true]
 
-Drives the comparison study's runner (resumable: finished runs are kept and skipped, interrupted ones start again,
-seeded; run it again in a later sitting to fill the table in), trains each run on its algorithm's defaults (the recipes'
-defaults) and evaluates it as a user who trains once would: the **final policy** (``last.pt``) over ``episodes``
-greedy episodes from the fixed start, the same evaluation as ``guidedog eval RUN checkpoint=last`` (and its JSON
-in ``RUN/eval/``). Beside it: the mean of the run's last ``last_evals`` periodic evaluations (did it stay
-solved?) and its best checkpoint (``best.pt``, picked by the periodic evaluations: reported, never instead).
+Drives the comparison study's runner (resumable: finished runs are kept and skipped, interrupted ones go on from
+their last checkpoint; run it again in a later sitting to fill the table in), trains each run on its algorithm's
+defaults (the recipes' defaults) and evaluates it as a user who trains once would: the **final policy**
+(``last.pt``) over ``episodes`` greedy episodes from the fixed start, the same evaluation as ``guidedog eval RUN
+checkpoint=last`` (and its JSON in ``RUN/eval/``). Beside it: the mean of the run's last ``last_evals`` periodic
+evaluations (did it stay solved?) and its best checkpoint (``best.pt``, picked by the periodic evaluations:
+reported, never instead).
 
 Per algorithm x maze: mean over seeds with a percentile-bootstrap 95% CI of success, collision-free success
 (reached the goal with no collision), the last evaluations' mean, the best checkpoint's success, collisions per

@@ -3,10 +3,12 @@ to end on a tiny budget (resume, restart, failure isolation, fail-fast errors)."
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from run_checks import StopAt, assert_same_modules, timeless_rows  # tests/run_checks.py
 from scipy import stats
 from scripts import load_recipe  # tests/scripts.py
 
@@ -14,9 +16,10 @@ from guidedog.algorithms import get_algorithm
 from guidedog.analysis import statistics as st
 from guidedog.analysis.figures import band, rolling_median, trailing_mean
 from guidedog.analysis.report import markdown_to_html, write_report
-from guidedog.analysis.study import StudyConfig, StudyError, execute, plan, run_study
-from guidedog.config import parse_cli
+from guidedog.analysis.study import StudyConfig, StudyError, execute, mark_resumable, plan, run_study
+from guidedog.config import apply_overrides, parse_cli
 from guidedog.logging import EpisodeRecorder, to_jsonable
+from guidedog.training import train
 
 
 # ---------------------------------------------------------------------------------------------------- statistics
@@ -306,10 +309,10 @@ def test_markdown_page_renders_the_report_subset_and_embeds_pngs(tmp_path):
 TINY = ["num_envs=4", "time_limit=10", "eval_episodes=1", "media=false"]
 
 
-def test_runner_end_to_end_resumes_and_restarts(tmp_path):
+def test_runner_end_to_end_skips_finished_runs_resumes_interrupted_ones_and_restarts_failed_ones(tmp_path):
     out = tmp_path / "study"
     cfg = StudyConfig(algorithms=["q"], layouts=["simple"], seeds=2, total_frames=64, workers=2, out=str(out),
-                      overrides=TINY, formats=["png"], bootstrap=100)
+                      overrides=[*TINY, "eval_every=32"], formats=["png"], bootstrap=100)
     first = run_study(cfg, log=lambda *_: None)
     assert sorted(first["runs"]["ran"]) == ["q_simple_s0", "q_simple_s1"] and not first["runs"]["failed"]
     summaries = {n: out / n / "summary.json" for n in ("q_simple_s0", "q_simple_s1")}
@@ -324,18 +327,38 @@ def test_runner_end_to_end_resumes_and_restarts(tmp_path):
     assert sorted(second["runs"]["skipped"]) == sorted(summaries) and not second["runs"]["ran"]
     assert {n: p.stat().st_mtime_ns for n, p in summaries.items()} == mtimes
 
-    # s1 interrupted (no summary.json, a stale file left behind); plus a run that fails in its process
-    summaries["q_simple_s1"].unlink()
-    (out / "q_simple_s1" / "stale.txt").write_text("left by a killed run")
+    # s1 interrupted half-way (its config, its checkpoint and records at its evaluation at 32 frames, no
+    # summary.json); plus a run
+    # that fails in its process
+    shutil.copytree(out / "q_simple_s1", tmp_path / "whole_s1")
+    shutil.rmtree(out / "q_simple_s1")
     runs = plan(cfg)
+    train("q", apply_overrides(get_algorithm("q").default_config(), runs[1]["args"]), hooks=[StopAt(32)])
+    summaries["q_simple_s1"].unlink()
     bad = {**runs[0], "name": "q_nowhere_s0", "dir": out / "q_nowhere_s0",
            "args": [*runs[0]["args"], "layout=no_such_layout", f"run_dir={out / 'q_nowhere_s0'}"]}
-    outcome = execute([*runs, bad], workers=2, log=lambda *_: None)
-    assert outcome["skipped"] == ["q_simple_s0"] and outcome["restarted"] == ["q_simple_s1"]
-    assert outcome["ran"] == ["q_simple_s1"] and outcome["failed"] == ["q_nowhere_s0"]
-    assert summaries["q_simple_s1"].exists() and not (out / "q_simple_s1" / "stale.txt").exists()
+    third = run_study(cfg, log=lambda *_: None)
+    assert third["runs"]["continued"] == ["q_simple_s1"] and third["runs"]["ran"] == ["q_simple_s1"]
+    assert "resuming from the last checkpoint" in (out / "q_simple_s1" / "train.log").read_text()
+    for name in ("episodes.csv", "evaluations.csv"):  # it went on from 32 frames as if never stopped
+        assert timeless_rows(out / "q_simple_s1" / name) == timeless_rows(tmp_path / "whole_s1" / name), name
+    assert_same_modules(out / "q_simple_s1", tmp_path / "whole_s1")
     assert summaries["q_simple_s0"].stat().st_mtime_ns == mtimes["q_simple_s0"]
-    assert "Traceback" in (out / "q_nowhere_s0" / "error.txt").read_text()
+
+    # a failed run starts again from nothing, as does one saved with another config; neither is resumed
+    mark = [*plan(cfg), bad]
+    outcome = execute(mark, workers=2, log=lambda *_: None)
+    assert outcome["failed"] == ["q_nowhere_s0"] and "Traceback" in (out / "q_nowhere_s0" / "error.txt").read_text()
+    (out / "q_simple_s1" / "summary.json").unlink()
+    (out / "q_simple_s1" / "stale.txt").write_text("left by a killed run")
+    saved = json.loads((out / "q_simple_s1" / "config.json").read_text())
+    (out / "q_simple_s1" / "config.json").write_text(json.dumps({**saved, "gamma": 0.5}))
+    again = [*plan(cfg), bad]
+    mark_resumable(again, log=lambda *_: None)
+    assert not again[1]["resume"] and not again[2]["resume"]  # another config; error.txt
+    outcome = execute(again, workers=2, log=lambda *_: None)
+    assert outcome["restarted"] == ["q_simple_s1", "q_nowhere_s0"] and outcome["ran"] == ["q_simple_s1"]
+    assert not (out / "q_simple_s1" / "stale.txt").exists() and summaries["q_simple_s1"].exists()
 
     with pytest.raises(StudyError, match="another config"):  # a finished run is never silently reused
         run_study(StudyConfig(**{**cfg.__dict__, "total_frames": 128}), log=lambda *_: None)

@@ -1,10 +1,10 @@
 """Recipes end to end on tiny budgets, resume, config errors, the registry and checkpoints."""
 
-import csv
 import json
 
 import pytest
 import torch
+from run_checks import StopAt, assert_same_modules, rows, timeless_rows  # tests/run_checks.py
 from scripts import load_recipe  # tests/scripts.py
 
 from guidedog.algorithms import Algorithm, available, get_algorithm, register
@@ -21,22 +21,7 @@ PER_ALGO = {"q": ["total_frames=200"], "dqn": ["total_frames=256", "frames_per_b
 
 
 
-def rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 PER_ALGO["hybrid_q"] = PER_ALGO["q"]
-
-
-def assert_same_modules(run_a, run_b):
-    """The two runs' last checkpoints hold the same modules, every tensor bit for bit."""
-    a, b = (load_checkpoint(run)["modules"] for run in (run_a, run_b))
-    assert a.keys() == b.keys()
-    for module, weights in a.items():
-        for key, value in weights.items():
-            if torch.is_tensor(value):
-                assert torch.equal(value, b[module][key]), (module, key)
 
 
 @pytest.mark.parametrize("name, extra", [("q_dynamic", ()), ("q_dynamic", ("consistent=true",)),
@@ -305,22 +290,6 @@ def test_the_curriculum_reaches_collector_worker_processes(tmp_path):
 # batches and minibatches small enough for a 256-frame run to update several times
 TINY_LEARNERS = {"dqn": dict(frames_per_batch=32, learning_starts=64, batch_size=32, replay_size=1000),
                  "ppo": dict(frames_per_batch=64, minibatch_size=32, epochs=1)}
-
-
-def timeless_rows(path):
-    """A records file's rows without their wall_seconds: what two runs that computed the same must agree on."""
-    return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in rows(path)]
-
-
-class StopAt(Hook):
-    name = "stop_at_frames"
-
-    def __init__(self, frames):
-        self.frames = frames
-
-    def on_update(self, trainer):
-        if trainer.frames >= self.frames:
-            trainer.stop(f"{self.frames} frames")
 
 
 @pytest.mark.parametrize("algo", ["q", "dqn", "ppo", "hybrid_q"])

@@ -98,21 +98,36 @@ def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
 
 
 def prepare(runs: list[dict], log=print) -> tuple[list[dict], dict[str, list]]:
-    """The runs still to train and the outcome so far: a finished run (summary.json) is skipped, an interrupted
-    or failed one is deleted, to start again from nothing (both backends)."""
-    outcome: dict[str, list] = {"skipped": [], "restarted": [], "ran": [], "failed": []}
+    """The runs still to train and the outcome so far (both backends): a finished run (summary.json) is skipped;
+    an interrupted one that the study marked ``run["resume"]`` (its saved config is the one planned and it left no
+    error.txt) is kept, to go on from its last checkpoint (``continued``); any other unfinished folder (a failed
+    run, or one trained with another config) is deleted, to start again from nothing (``restarted``)."""
+    outcome: dict[str, list] = {"skipped": [], "continued": [], "restarted": [], "ran": [], "failed": []}
     todo = []
     for run in runs:
         if (run["dir"] / "summary.json").exists():
             outcome["skipped"].append(run["name"])
             continue
-        if run["dir"].exists():  # interrupted or failed before: start again from nothing
+        if run.get("resume"):
+            outcome["continued"].append(run["name"])
+        elif run["dir"].exists():  # failed, or saved with another config: start again from nothing
             shutil.rmtree(run["dir"])
             outcome["restarted"].append(run["name"])
         todo.append(run)
     if outcome["skipped"]:
         log(f"{len(outcome['skipped'])} finished run(s) skipped")
+    if outcome["continued"]:
+        log(f"{len(outcome['continued'])} interrupted run(s) go on from their last checkpoint: "
+            f"{', '.join(outcome['continued'])}")
     return todo, outcome
+
+
+def resume_args(run: dict) -> list[str]:
+    """A kept run's launch arguments: its own overrides plus ``resume=`` (every override equals the saved config's,
+    so the run's ``resolve_config`` accepts them), with a line in its train.log saying where it went on."""
+    with open(Path(run["dir"]) / "train.log", "a") as log:
+        log.write("\n--- the study was run again: resuming from the last checkpoint ---\n")
+    return [*run["args"], f"resume={run['dir']}"]
 
 
 def record_failure(run: dict, message: str, outcome: dict, log=print) -> None:
@@ -140,7 +155,8 @@ def execute(runs: list[dict], workers: int, log=print) -> dict[str, list[str]]:
                 run = todo.pop(0)
                 started += 1
                 log(f"[{started}/{total}] start {run['name']}")
-                active[run["name"]] = (run, _launch(run), time.time())
+                proc = _launch(run, resume_args(run), "a") if run.get("resume") else _launch(run)
+                active[run["name"]] = (run, proc, time.time())
             time.sleep(0.2)
             for name, (run, proc, t0) in list(active.items()):
                 if proc.poll() is None:
@@ -154,10 +170,10 @@ def execute(runs: list[dict], workers: int, log=print) -> dict[str, list[str]]:
                 record_failure(run, f"the training process exited with code {proc.returncode} without a summary "
                                     "(killed or crashed; see train.log)", outcome, log)
     except _Terminated:
-        log("terminated: stopping the runs in progress (they restart on the next study run)")
+        log("terminated: stopping the runs in progress (they go on from their last checkpoint on the next study run)")
         raise SystemExit(143) from None
     finally:
-        for _run, proc, _t0 in active.values():  # interrupted: stop our children; their folders restart next time
+        for _run, proc, _t0 in active.values():  # interrupted: stop our children; they resume next time
             if proc.poll() is None:
                 proc.terminate()
                 try:
@@ -169,4 +185,4 @@ def execute(runs: list[dict], workers: int, log=print) -> dict[str, list[str]]:
     return outcome
 
 
-__all__ = ["execute", "prepare", "record_failure"]
+__all__ = ["execute", "prepare", "record_failure", "resume_args"]

@@ -8,9 +8,10 @@ inside the Ray worker: the run gets a fresh interpreter (no state left by an ear
 stdout goes to the run's ``train.log`` as before, a crash in C loses only that process, and the run folder and its
 records are the same as with local processes. The child dies with its worker (``PR_SET_PDEATHSIG``).
 
-Retries: the driver deletes interrupted folders before it starts (as the local backend does), so a task that finds
-its folder already holding a run is a retry of itself: its worker died (Ray retries it, ``max_retries``), or the
-training process was killed by a signal (the task raises :class:`RunInterrupted`, which Ray retries too). The retry
+Retries: the driver keeps only the interrupted folders that can go on (``run["resume"]``, as the local backend does)
+and deletes the others before it starts, so a task that finds its folder already holding a run goes on with it: a
+study run interrupted earlier, or a retry of itself when its worker died (Ray retries it, ``max_retries``) or the
+training process was killed by a signal (the task raises :class:`RunInterrupted`, which Ray retries too). It
 resumes the run from its last checkpoint (``resume=<run folder>``: exact for single-process collection, see
 docs/reliability.md) and appends to ``train.log``; what is lost is the work since that checkpoint, which the task
 measures and the study logs. A run that fails with an error (a Python exception, written to error.txt) is not
@@ -194,7 +195,7 @@ def execute_ray(runs: list[dict], cfg, log=print) -> dict[str, list]:
                 run = pending.pop(ref)
                 _collect(ray, ref, run, time.time() - t0[run["name"]], outcome, log)
     except (_Terminated, KeyboardInterrupt):
-        log("interrupted: cancelling the runs in progress (they restart on the next study run)")
+        log("interrupted: cancelling the runs in progress (they resume from their last checkpoint next time)")
         for ref in pending:
             ray.cancel(ref, force=True)
         raise SystemExit(143) from None

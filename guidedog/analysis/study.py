@@ -6,9 +6,11 @@
 Every run is ``guidedog.training.train`` in its own fresh interpreter (``workers`` at a time, one torch thread
 each) writing ``<out>/<algorithm>_<layout>_s<seed>/``. Why processes rather than threads or a pool: the loops are
 CPU-bound Python, and one run that crashes (even in C) must not take the others down. The study is resumable: a
-run folder with summary.json is finished and skipped, one without it was interrupted and is deleted and started
-again (runs are seeded, so a restart reproduces what the lost one would have done); a failure writes the
-traceback to the run folder's error.txt and the other runs go on. Then the analysis (statistics.json), the
+run folder with summary.json is finished and skipped; one without it was interrupted and goes on from its last
+checkpoint (``resume=``; bit for bit for single-process runs, docs/reliability.md), unless it failed (error.txt)
+or was saved with another config: then it is deleted and started again (runs are seeded, so a restart reproduces
+what the lost one would have done); a failure writes the traceback to the run folder's error.txt and the other
+runs go on. Then the analysis (statistics.json), the
 figures (figures/) and the report (report.md, report.html) are built from whatever runs finished.
 
 ``backend=ray`` dispatches the same per-run process as one Ray task each (:mod:`guidedog.analysis.ray_backend`,
@@ -149,20 +151,40 @@ def _config_differences(expected: dict, saved: dict, defaults: dict | None = Non
             and not (k not in saved and k in defaults and expected.get(k) == defaults[k])]
 
 
+def _saved_differences(run: dict) -> list[str] | None:
+    """How the config saved in ``run``'s folder differs from the planned one (``[]``: it is that run); None when
+    the folder holds no readable config.json."""
+    try:
+        saved = json.loads((run["dir"] / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    defaults = json.loads(json.dumps(unrecorded_values(get_algorithm(run["algorithm"]).config_cls)))
+    return _config_differences(json.loads(json.dumps(run["config"])), saved, defaults)
+
+
 def check_finished(runs: list[dict]) -> None:
     """A finished run trained with another config than the study now asks for would be silently reused: refuse."""
     for run in runs:
         if not (run["dir"] / "summary.json").exists():
             continue
-        try:
-            saved = json.loads((run["dir"] / "config.json").read_text())
-        except (OSError, ValueError):
-            continue
-        defaults = json.loads(json.dumps(unrecorded_values(get_algorithm(run["algorithm"]).config_cls)))
-        diff = _config_differences(json.loads(json.dumps(run["config"])), saved, defaults)
+        diff = _saved_differences(run)
         if diff:
             raise StudyError(f"finished run {run['dir']} was trained with another config ({'; '.join(diff)}); "
                              "use another out= or delete that run folder")
+
+
+def mark_resumable(runs: list[dict], log=print) -> None:
+    """``run["resume"] = True`` for each interrupted run (a folder without summary.json) that can go on from its
+    last checkpoint: its saved config is the planned one and it left no error.txt (a run that failed in its process
+    would fail the same way again, and a checkpoint may be what failed). Any other unfinished folder starts again."""
+    for run in runs:
+        folder = run["dir"]
+        if (folder / "summary.json").exists() or not folder.exists():
+            continue
+        diff = _saved_differences(run)
+        if diff:
+            log(f"{run['name']}: its folder was trained with another config ({'; '.join(diff)}); starting it again")
+        run["resume"] = diff == [] and not (folder / "error.txt").exists()
 
 
 # ---------------------------------------------------------------------------------------------------- study
@@ -226,7 +248,7 @@ def build_outputs(cfg: StudyConfig, log=print) -> dict:
 
 def run_study(cfg: StudyConfig, argv: list[str] | None = None, log=print) -> dict:
     """Run (or resume) the study, then build the analysis, figures and report; returns
-    ``{"runs": {skipped, restarted, ran, failed}, "analysis", "figures", "md", "html"}``.
+    ``{"runs": {skipped, continued, restarted, ran, failed}, "analysis", "figures", "md", "html"}``.
 
     ``argv`` is the command line saved into study.json: the recipe's arguments, or ``[script.py, *arguments]``
     for another script (None: a library call, recorded with the config's repr)."""
@@ -240,6 +262,7 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None, log=print) -> dic
         return {"runs": {}, **build_outputs(cfg, log)}
     runs = plan(cfg)
     check_finished(runs)
+    mark_resumable(runs, log)
     if cfg.backend == "ray":  # Ray installed and the address reachable, before anything is written
         from guidedog.analysis.ray_backend import preflight
 
@@ -262,4 +285,4 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None, log=print) -> dic
 
 
 __all__ = ["BACKENDS", "StudyConfig", "StudyError", "_child", "build_outputs", "command_line", "execute", "load_study",
-           "plan", "prepare", "record_failure", "run_name", "run_study"]
+           "mark_resumable", "plan", "prepare", "record_failure", "run_name", "run_study"]
