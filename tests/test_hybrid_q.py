@@ -173,6 +173,45 @@ def test_decoupled_table_is_tabular_q_and_the_residual_fits_what_it_leaves():
         HybridQLoss(q, coupling="both")
 
 
+@pytest.mark.parametrize("coupling", ["joint", "decoupled"])
+def test_action_gap_lowers_the_target_by_beta_times_the_gap_of_the_value_it_is_for(coupling):
+    """Advantage learning in the hybrid: a zero residual moves the table exactly as TabularQLoss(action_gap) does;
+    a non-zero one enters the gap with joint coupling (the target is the hybrid's), not with decoupled."""
+    init = torch.tensor([[0.5, -1.0], [2.0, 1.0], [0.0, 3.0], [0.0, 0.0]])
+    td = batch(states=[0, 1, 2], actions=[1, 0, 0], rewards=[1.0, -0.5, 0.2], next_states=[2, 3, 1],
+               terminated=[False, True, False])
+    torch.manual_seed(0)
+    q = HybridQ(num_states=4, observation_size=OBS, num_actions=2, hidden=(8,))
+    q.init_table_from(init)
+    reference, plain = QTable(4, 2), QTable(4, 2)
+    reference.init_from(init)
+    plain.init_from(init)
+    HybridQLoss(q, gamma=0.9, alpha=0.5, delay_residual=False, coupling=coupling, action_gap=0.5)(td)
+    TabularQLoss(reference, gamma=0.9, alpha=0.5, action_gap=0.5)(td)
+    TabularQLoss(plain, gamma=0.9, alpha=0.5)(td)
+    assert torch.allclose(q.table, reference.table, atol=1e-6)  # a zero residual: tabular advantage learning
+    assert not torch.allclose(reference.table, plain.table)  # and the operator moved it
+
+    q.init_table_from(init)
+    with torch.no_grad():  # a non-zero residual
+        for p in q.residual.parameters():
+            p.normal_(0.0, 0.5)
+        f = q.residual_values(TensorDict(observation=td["observation"], batch_size=[3]))
+        f_next = q.residual_values(TensorDict(observation=td["next", "observation"], batch_size=[3]))
+    joint = coupling == "joint"
+    values = init[[0, 1, 2]] + (f if joint else 0.0)  # the value the target is for
+    bootstrap = (init[[2, 3, 1]] + (f_next if joint else 0.0)).max(-1).values
+    y = torch.tensor([1.0, -0.5, 0.2]) + 0.9 * torch.tensor([1.0, 0.0, 1.0]) * bootstrap
+    taken = values[[0, 1, 2], [1, 0, 0]]
+    y = y - 0.5 * (values.max(-1).values - taken)
+    expected = init.clone()
+    expected[[0, 1, 2], [1, 0, 0]] += 0.5 * (y - taken)
+    HybridQLoss(q, gamma=0.9, alpha=0.5, delay_residual=False, coupling=coupling, action_gap=0.5)(td)
+    assert torch.allclose(q.table, expected, atol=1e-5)
+    with pytest.raises(ValueError, match="action_gap"):
+        HybridQLoss(q, action_gap=1.0)
+
+
 def table_and_residual_after_chain(coupling, bound):
     """Train a hybrid with ``coupling`` on the chain (gamma 0.9); its table, its residual per state, and Q*."""
     torch.manual_seed(0)
@@ -331,7 +370,7 @@ def test_residual_reads_the_local_keys_the_flat_observation_scaled():
         local_keys(HybridQConfig(observation_keys=("gps", "heading")))
 
 
-@pytest.mark.parametrize("override", ["visit_steps=true", "consistent=true", "action_gap=0.5"])
+@pytest.mark.parametrize("override", ["visit_steps=true", "consistent=true"])
 def test_tabular_update_rules_the_hybrid_loss_does_not_apply_are_refused(override):
     """HybridQConfig inherits tabular q's keys; one its loss would ignore is a one-line error, not a silent no-op."""
     from guidedog.config import ConfigError, apply_overrides

@@ -65,7 +65,7 @@ class HybridQConfig(QConfig):
             raise ConfigError("config key 'n_steps': hybrid_q's loss bootstraps one step ahead; only tabular q takes "
                               "n-step targets")
         # the table's own update rules, which HybridQLoss (one TD target for table and residual) does not apply
-        for key in ("visit_steps", "consistent", "action_gap"):
+        for key in ("visit_steps", "consistent"):
             if getattr(self, key):
                 raise ConfigError(f"config key {key!r}: a tabular q update rule that hybrid_q's loss does not "
                                   "apply; only tabular q takes it")
@@ -125,7 +125,8 @@ def build(cfg: HybridQConfig, env) -> OffPolicyParts:
     explore = EGreedyModule(env.action_spec, eps_init=cfg.eps_init, eps_end=cfg.eps_end,
                             annealing_num_steps=max(cfg.eps_frames, 1))
     loss = HybridQLoss(qnet, gamma=cfg.gamma, alpha=cfg.alpha, delay_residual=cfg.target_tau > 0,
-                       loss_function=cfg.loss, coupling=cfg.coupling, next_action=cfg.next_action)
+                       loss_function=cfg.loss, coupling=cfg.coupling, next_action=cfg.next_action,
+                       action_gap=cfg.action_gap)
     optimizer = torch.optim.Adam(qnet.residual.parameters(), lr=cfg.lr)
 
     def schedules(frames: int) -> dict:

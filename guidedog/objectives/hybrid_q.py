@@ -41,6 +41,11 @@ WAIT keeps costing only one step and nothing ever ends the stall. Evaluating the
 WAIT bootstraps from WAIT again, its value falls towards ``-step_cost / (1 - gamma)`` and the table overrules
 the residual there. With a zero residual it is exactly ``max_a' T[s', a']``.
 
+``action_gap=beta``, advantage learning (Bellemare et al. 2016, as :class:`TabularQLoss` applies it): the target
+is lowered by ``beta * (max_b Q(s, b) - Q(s, a))`` before either term fits it, ``Q`` the value the target is for:
+the hybrid ``T + f_theta`` with ``joint``, the table with ``decoupled`` and ``advantage``. With a zero residual it is
+exactly tabular Q-learning with that operator.
+
 Why the target uses the *live table* but a *target copy of the residual* (``delay_residual``): the table is the
 tabular learner, and tabular Q-learning bootstraps from the current table (a lagged table would only slow the
 fast credit assignment the hybrid keeps it for); the residual is a function approximator bootstrapping on itself,
@@ -92,6 +97,7 @@ class HybridQLoss(LossModule):
     ``next_action`` (``"decoupled"`` and ``"advantage"``): the table bootstraps from ``max_a' T[s', a']``
     (``"table"``: plain tabular Q-learning) or from ``T[s', a*]`` with ``a* = argmax_a' (T[s', a'] +
     f_theta(o')[a'])``, the action the hybrid agent takes (``"hybrid"``; module docstring).
+    ``action_gap`` (in ``[0, 1)``): advantage learning (module docstring); 0: off.
     """
 
     @dataclass
@@ -115,8 +121,11 @@ class HybridQLoss(LossModule):
 
     def __init__(self, module: HybridQ, gamma: float = 0.99, alpha: float = 0.1, delay_residual: bool = True,
                  loss_function: str = "huber", duplicates: str = "sequential", coupling: str = "joint",
-                 next_action: str = "table"):
+                 next_action: str = "table", action_gap: float = 0.0):
         super().__init__()
+        if not 0.0 <= action_gap < 1.0:
+            raise ValueError(f"action_gap must be in [0, 1), got {action_gap}")
+        self.action_gap = action_gap
         if coupling not in _COUPLINGS:
             raise ValueError(f"coupling must be one of {_COUPLINGS}, got {coupling!r}")
         if next_action not in _NEXT_ACTIONS:
@@ -203,6 +212,10 @@ class HybridQLoss(LossModule):
                 next_value = next_q.max(-1).values
             target = reward + self.gamma * (1.0 - terminated) * next_value
             table_sa = table[state, action]  # a copy: the table update below does not change it
+            if self.action_gap:  # lowered by beta times the gap of the value the target is for (the hybrid's, joint)
+                values = table[state] if plain_table else table[state] + self.module.residual_values(now)
+                target = target - self.action_gap * (values.max(-1).values - values.gather(
+                    -1, action.unsqueeze(-1)).squeeze(-1))
             # what the residual's output is compared with: T[s, a] (so it fits y - T[s, a]) or, for advantage,
             # max_b T[s, b] (so it fits the sampled advantage y - V_T(s))
             baseline = table[state].max(-1).values if self.coupling == "advantage" else table_sa
