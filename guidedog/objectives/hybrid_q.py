@@ -201,6 +201,7 @@ class HybridQLoss(LossModule):
         state = self.module.qtable._index(now)
 
         plain_table = self.coupling != "joint"  # decoupled and advantage: the table is plain tabular Q-learning
+        residual_now = self.module.residual_values(now)  # with grad: the loss's term; detached: the action gap's
         with torch.no_grad():
             next_q = self.module.table_values(nxt)
             if not plain_table:
@@ -213,14 +214,14 @@ class HybridQLoss(LossModule):
             target = reward + self.gamma * (1.0 - terminated) * next_value
             table_sa = table[state, action]  # a copy: the table update below does not change it
             if self.action_gap:  # lowered by beta times the gap of the value the target is for (the hybrid's, joint)
-                values = table[state] if plain_table else table[state] + self.module.residual_values(now)
+                values = table[state] if plain_table else table[state] + residual_now.detach()
                 target = target - self.action_gap * (values.max(-1).values - values.gather(
                     -1, action.unsqueeze(-1)).squeeze(-1))
             # what the residual's output is compared with: T[s, a] (so it fits y - T[s, a]) or, for advantage,
             # max_b T[s, b] (so it fits the sampled advantage y - V_T(s))
             baseline = table[state].max(-1).values if self.coupling == "advantage" else table_sa
 
-        residual_sa = self.module.residual_values(now).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        residual_sa = residual_now.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         error = target - (baseline + residual_sa)  # gradient reaches theta only
         delta = (target - (table_sa + residual_sa)).detach()  # the hybrid Q's TD error (logged)
         table_step(table, state, action, target - table_sa if plain_table else delta, self.alpha, self.duplicates)
