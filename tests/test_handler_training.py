@@ -1,7 +1,6 @@
 """The handler in training and evaluation (issue 16): config keys, the reward terms, episode statistics and team
 success, records, the recipe, `guidedog eval RUN handler=on` of a policy trained without one, the benchmark."""
 
-import csv
 import json
 import math
 import runpy
@@ -11,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from run_checks import rows  # tests/run_checks.py
 from scripts import ROOT, load_benchmark, load_recipe  # tests/scripts.py
 from tensordict import TensorDict
 
@@ -27,11 +27,6 @@ TINY = ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "med
         "frames_per_batch=128", "minibatch_size=64", "epochs=1", "curriculum_start=0.9", "curriculum_end=0.5",
         "curriculum_frames=100"]
 
-
-
-def rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def test_handler_keys_turn_it_on_and_keep_every_other_observation_as_it_was():

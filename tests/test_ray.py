@@ -5,7 +5,6 @@ docs/scale.md. Without Ray installed the Ray tests are skipped."""
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import json
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from run_checks import timeless_rows  # tests/run_checks.py
 from scripts import ROOT  # tests/scripts.py
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType
@@ -46,11 +46,6 @@ def local_ray():
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
     yield ray
     ray.shutdown()
-
-
-def rows(path: Path, drop=("wall_seconds",)) -> list[dict]:
-    with open(path, newline="") as f:
-        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
 
 
 def _children_of_study(run_dir: Path) -> list[int]:
@@ -123,7 +118,8 @@ def test_study_on_ray_equals_local_and_a_killed_worker_resumes_from_its_checkpoi
 
     for name in local["runs"]["ran"]:  # per-run records equal (wall time aside), so are the statistics
         for records in ("episodes.csv", "evaluations.csv"):
-            assert rows(out / name / records) == rows(tmp_path / "local" / name / records), (name, records)
+            assert timeless_rows(out / name / records) == timeless_rows(tmp_path / "local" / name / records), \
+                (name, records)
     assert json.loads((out / "statistics.json").read_text()) == \
         json.loads((tmp_path / "local" / "statistics.json").read_text())
     assert (out / "report.md").exists() and (out / "report.html").exists()

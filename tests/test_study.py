@@ -328,8 +328,7 @@ def test_runner_end_to_end_skips_finished_runs_resumes_interrupted_ones_and_rest
     assert {n: p.stat().st_mtime_ns for n, p in summaries.items()} == mtimes
 
     # s1 interrupted half-way (its config, its checkpoint and records at its evaluation at 32 frames, no
-    # summary.json); plus a run
-    # that fails in its process
+    # summary.json); plus a run that fails in its process
     shutil.copytree(out / "q_simple_s1", tmp_path / "whole_s1")
     shutil.rmtree(out / "q_simple_s1")
     runs = plan(cfg)
@@ -346,8 +345,7 @@ def test_runner_end_to_end_skips_finished_runs_resumes_interrupted_ones_and_rest
     assert summaries["q_simple_s0"].stat().st_mtime_ns == mtimes["q_simple_s0"]
 
     # a failed run starts again from nothing, as does one saved with another config; neither is resumed
-    mark = [*plan(cfg), bad]
-    outcome = execute(mark, workers=2, log=lambda *_: None)
+    outcome = execute([*plan(cfg), bad], workers=2, log=lambda *_: None)
     assert outcome["failed"] == ["q_nowhere_s0"] and "Traceback" in (out / "q_nowhere_s0" / "error.txt").read_text()
     (out / "q_simple_s1" / "summary.json").unlink()
     (out / "q_simple_s1" / "stale.txt").write_text("left by a killed run")
