@@ -1,7 +1,7 @@
 """The ``guidedog`` command: train, evaluate, render, study, bench, mazes.
 
     guidedog train ALGO [key=value ...]                 # as a recipe; `guidedog train ppo --help` lists the keys
-    guidedog eval RUN_DIR [checkpoint=last|best] [episodes=100] [layout=NAME|FILE] [seed=N] [handler=on]
+    guidedog eval RUN_DIR [checkpoint=last|best] [episodes=100] [layout=NAME|FILE] [seed=N] [handler=on] [shield=on]
     guidedog render RUN_DIR [out=episode.mp4] [checkpoint=last|best] [layout=NAME|FILE] [seed=N]
     guidedog study [key=value ...]                      # as recipes/compare.py
     guidedog bench NAME [args ...]                      # benchmarks/NAME.py of a source checkout
@@ -38,6 +38,9 @@ class EvalConfig(Validated):
                        choices=("", "quadruped", "fast"))
     handler: str = option("", "on: the handler walks behind the dog (a policy trained without one keeps its "
                               "observation; docs/handler.md) | off | empty: the run's own", choices=("", "on", "off"))
+    shield: str = option("", "on: the handler shield replaces macros whose predicted handler path meets a "
+                             "pedestrian or a wall (guidedog.envs.shield; needs the handler) | off | empty: the "
+                             "run's own", choices=("", "on", "off"))
 
 
 @dataclass
@@ -85,15 +88,16 @@ def cmd_eval(argv: list[str]) -> None:
         _parse(EvalConfig(), argv)
     run_dir, rest = _run_dir(argv, "eval")
     cfg = _parse(EvalConfig(), rest)
-    handler = {"": None, "on": True, "off": False}[cfg.handler]
+    handler, shield = ({"": None, "on": True, "off": False}[v] for v in (cfg.handler, cfg.shield))
     if cfg.layout in HELDOUT_SETS:  # one episode on each of its mazes (episodes: how many mazes)
         r = evaluate_set(run_dir, cfg.layout, cfg.checkpoint, cfg.episodes, None if cfg.seed < 0 else cfg.seed,
-                         cfg.body or None, handler)
+                         cfg.body or None, handler, shield=shield)
     else:
         r = evaluate_run(run_dir, cfg.checkpoint, cfg.episodes, cfg.layout or None,
-                         None if cfg.seed < 0 else cfg.seed, cfg.num_envs, cfg.body or None, handler)
+                         None if cfg.seed < 0 else cfg.seed, cfg.num_envs, cfg.body or None, handler, shield)
     rows = [("run", r["run_dir"]), ("algorithm", r["algorithm"]), ("trained on", r["trained_on"]),
-            ("evaluated on", f"{r['layout']} ({r['body']}{', handler' if r.get('handler') else ''})"),
+            ("evaluated on", f"{r['layout']} ({r['body']}{', handler' if r.get('handler') else ''}"
+                             f"{', shield' if r.get('shield') else ''})"),
             ("checkpoint", f"{r['checkpoint']} ({r['frames']} frames)"),
             ("episodes", r["episodes"]), ("success", f"{r['success_rate']:.1%}"),
             ("collision-free success", f"{r['collision_free_success_rate']:.1%}"),

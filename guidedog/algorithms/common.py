@@ -10,7 +10,7 @@ from torchrl.envs import CatFrames, Compose
 from guidedog.config import ConfigError, RunConfig, option
 from guidedog.envs.bodies import BODIES
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, HANDLER_OBSERVATION_KEYS, OBSERVATION_MODES, resolve_scales
-from guidedog.envs.handler import HANDLER_SIDES, HandlerConfig
+from guidedog.envs.handler import HANDLER_CARRY, HANDLER_SIDES, HandlerConfig
 from guidedog.envs.pedestrians import AVOIDANCE_MODES
 from guidedog.envs.transforms import (
     ClearanceReward,
@@ -99,6 +99,17 @@ class NavigationConfig(RunConfig):
                                                                     "body) is a near miss")
     arrival_margin: float = option(_HANDLER.arrival_margin, "handler: team success needs it within handler_length + "
                                                             "this (m) of the goal when the dog arrives")
+    handler_carry: str = option(_HANDLER.handler_carry, "handler: whose velocity carries the delayed handle on: "
+                                "dog (default) | handle (its own; the model before the twenty-third session, "
+                                "in which a handler drifts around a dog that stands still)",
+                                choices=HANDLER_CARRY, legacy="handle")  # runs saved before: the model they had
+    handler_shield: bool = option(_HANDLER.handler_shield, "handler: the world replaces a macro whose predicted "
+                                  "handler path meets a pedestrian or a wall with WAIT, or the safest macro "
+                                  "(guidedog.envs.shield; it knows where the pedestrians are and walk)")
+    shield_horizon: int = option(_HANDLER.shield_horizon, "handler_shield: macros it predicts ahead", minimum=2,
+                                 maximum=20)
+    shield_margin: float = option(_HANDLER.shield_margin, "handler_shield: the predicted clearance (m) a macro must "
+                                  "keep to be played", minimum=0)
     handler_observation: bool = option(True, "handler: append its keys (handler_position, handler_velocity, "
                                              "harness_tension, handler_collision) to observation_keys")
     handler_collision_reward: float = option(0.0, "handler: reward on a handler collision (0: off)")

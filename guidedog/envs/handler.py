@@ -9,8 +9,11 @@ The model (one vectorised numpy controller, :class:`HandlerFollower`, shared by 
 batched simulator, set once per macro like the pedestrians' commands):
 
 - **Delayed harness** (after Kim et al. 2023): the handler walks toward where the handle's end was
-  ``handler_lag`` seconds ago, carried on at the velocity it had then (a person who feels the handle late and
-  expects it to keep moving), at most ``handler_speed`` m/s. So in a steady walk it keeps the harness length
+  ``handler_lag`` seconds ago, carried on at the velocity the dog had then (a person who feels the handle late and
+  expects it to keep moving), at most ``handler_speed`` m/s. (``handler_carry="handle"``, the model before the
+  twenty-third session, carried it on at the handle's own velocity. The handle pivots toward the handler, so the
+  handler's own sideways step moved the handle, which it then followed on: beside a dog that stood still it kept
+  circling it at a few cm/s until a wall or a pedestrian stopped it.) So in a steady walk it keeps the harness length
   exactly, and the delay shows where the dog changes what it does: the harness goes taut for a moment when
   the dog sets off, the handler overshoots when it stops, and keeps going the old way for a moment after a
   turn. The handle is rigid in length and pivots where it meets the harness: its end lies ``handler_length``
@@ -42,6 +45,7 @@ from guidedog.envs.events import HANDLER_EVENT_KEYS, detect_handler_events, egoc
 from guidedog.envs.robot import ROBOT_GEOM_GROUP
 
 HANDLER_SIDES = ("behind", "left", "right")
+HANDLER_CARRY = ("dog", "handle")  # whose velocity carries the delayed handle on (HandlerConfig.handler_carry)
 # the direction from the dog to its handler, in the dog's frame (radians from straight ahead, counter-clockwise)
 SIDE_ANGLES = {"behind": np.pi, "left": 0.75 * np.pi, "right": -0.75 * np.pi}
 HANDLER_HEIGHT = 1.7
@@ -67,8 +71,12 @@ class HandlerConfig:
     right). handler_lag: how long ago (s) the handle was where it walks to. handler_speed: its top speed (m/s).
     handler_stiffness: the taut harness's pull per metre of stretch (N/m; 0: it never slows the dog).
     handler_side_rate: how fast the handle swings to the handler's side (radians per metre the dog walks).
+    handler_carry: whose velocity at that time carries the delayed handle on: the dog's (default) or the
+    handle's own (the model before; it drifts around a dog that stands still).
     near_miss_distance: a pedestrian's body this close (m) to the handler's is a near miss. arrival_margin:
-    team arrival needs the handler within handler_length + this (m) of the goal.
+    team arrival needs the handler within handler_length + this (m) of the goal. handler_shield: the world
+    replaces a macro whose predicted handler path meets a pedestrian or a wall (:mod:`guidedog.envs.shield`),
+    predicting shield_horizon macros ahead and asking for shield_margin (m) of clearance.
     """
 
     handler: bool = False
@@ -81,15 +89,27 @@ class HandlerConfig:
     handler_side_rate: float = 0.5
     near_miss_distance: float = 0.3
     arrival_margin: float = 0.3
+    handler_carry: str = "dog"
+    handler_shield: bool = False
+    shield_horizon: int = 3
+    shield_margin: float = 0.05
 
     def __post_init__(self):
-        if not isinstance(self.handler, bool | np.bool_):
-            raise ValueError(f"'handler' must be True or False, got {self.handler!r}")
+        for name in ("handler", "handler_shield"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"'{name}' must be True or False, got {getattr(self, name)!r}")
+        if self.handler_shield and not self.handler:
+            raise ValueError("'handler_shield' needs handler=on (it shields the handler)")
+        horizon = self.shield_horizon
+        if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or not 2 <= horizon <= 20:
+            raise ValueError(f"'shield_horizon' must be a whole number of macros in [2, 20], got {horizon!r}")
+        if self.handler_carry not in HANDLER_CARRY:
+            raise ValueError(f"'handler_carry' must be one of {', '.join(HANDLER_CARRY)}, got {self.handler_carry!r}")
         if self.handler_side not in HANDLER_SIDES:
             raise ValueError(f"'handler_side' must be one of {', '.join(HANDLER_SIDES)}, got {self.handler_side!r}")
         bounds = {"handler_radius": (0.05, 0.5), "handler_length": (0.3, 3.0), "handler_lag": (0.0, 5.0),
                   "handler_speed": (0.1, 5.0), "handler_stiffness": (0.0, 1e4), "handler_side_rate": (0.0, 100.0),
-                  "near_miss_distance": (0.0, GAP_CUTOFF), "arrival_margin": (0.0, 10.0)}
+                  "near_miss_distance": (0.0, GAP_CUTOFF), "arrival_margin": (0.0, 10.0), "shield_margin": (0.0, 1.0)}
         for name, (lo, hi) in bounds.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not lo <= value <= hi:
@@ -220,8 +240,8 @@ class HandlerFollower:
     """The delayed-harness follower for ``num_envs`` dogs (module docstring): per-sub-env state and the velocity
     command of each macro, vectorised over sub-envs.
 
-    State: the handle end's positions at the last macro starts (newest first, as deep as the lag needs), the
-    dog's position at the last macro start (how far it walked: the handle's swing), and the handler's path so
+    State: the handle end's and the dog's positions at the last macro starts (newest first, as deep as the lag
+    needs; the newest dog position also says how far it walked: the handle's swing), and the handler's path so
     far (the last point and heading it was measured at: smoothness)."""
 
     def __init__(self, cfg: HandlerConfig, num_envs: int, macro_duration: float):
@@ -231,7 +251,7 @@ class HandlerFollower:
         self.back = cfg.handler_lag / self.dt - 1.0
         depth = max(3, int(np.floor(max(self.back + 1.0, 0.0))) + 2)
         self.handles = np.zeros((self.num_envs, depth, 2))
-        self.dog_prev = np.zeros((self.num_envs, 2))
+        self.dogs = np.zeros((self.num_envs, depth, 2))
         self.path_xy = np.zeros((self.num_envs, 2))
         self.path_heading = np.full(self.num_envs, np.nan)
 
@@ -239,7 +259,7 @@ class HandlerFollower:
         """Sub-envs ``ids`` start an episode: the handle has always been where the handler stands."""
         ids = np.asarray(ids, dtype=np.int64)
         self.handles[ids] = np.asarray(handler_xy, dtype=float)[:, None, :]
-        self.dog_prev[ids] = dog_xy
+        self.dogs[ids] = np.asarray(dog_xy, dtype=float)[:, None, :]
         self.path_xy[ids] = handler_xy
         self.path_heading[ids] = np.nan
 
@@ -254,14 +274,15 @@ class HandlerFollower:
         # swing the handle toward the handler's side, by at most side_rate radians per metre the dog walked forward
         # (beyond SWING_DEADBAND a macro: a dog that waits or turns in place, its gait jittering, swings nothing)
         forward = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-        walked = np.maximum(((dog_xy - self.dog_prev) * forward).sum(axis=-1) - SWING_DEADBAND, 0.0)
+        walked = np.maximum(((dog_xy - self.dogs[:, 0]) * forward).sum(axis=-1) - SWING_DEADBAND, 0.0)
         angle = np.arctan2(u[:, 0] * side[:, 1] - u[:, 1] * side[:, 0], (u * side).sum(axis=-1))
         turn = np.clip(angle, -cfg.handler_side_rate * walked, cfg.handler_side_rate * walked)
         c, s = np.cos(turn), np.sin(turn)
         u = np.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], axis=-1)
         self.handles[:, 1:] = self.handles[:, :-1].copy()
         self.handles[:, 0] = dog_xy + cfg.handler_length * u
-        self.dog_prev[...] = dog_xy
+        self.dogs[:, 1:] = self.dogs[:, :-1].copy()
+        self.dogs[:, 0] = dog_xy
         step = self.delayed_handle() - handler_xy
         length = np.linalg.norm(step, axis=-1, keepdims=True)
         reach = cfg.handler_speed * self.dt
@@ -269,14 +290,16 @@ class HandlerFollower:
 
     def delayed_handle(self) -> np.ndarray:
         """(N, 2) where the handler aims to be at this macro's end: where the handle's end was ``handler_lag``
-        seconds before, carried on for ``handler_lag`` at the velocity it had then."""
-        then, before = self._handle_at(self.back), self._handle_at(self.back + 1.0)
-        return then + (self.cfg.handler_lag / self.dt) * (then - before)
+        seconds before, carried on for ``handler_lag`` at the dog's velocity then (``handler_carry="handle"``: the
+        handle's own)."""
+        carried = self.dogs if self.cfg.handler_carry == "dog" else self.handles
+        velocity = self._at(carried, self.back) - self._at(carried, self.back + 1.0)  # metres a macro
+        return self._at(self.handles, self.back) + (self.cfg.handler_lag / self.dt) * velocity
 
-    def _handle_at(self, back: float) -> np.ndarray:
-        """The handle end ``back`` macros before the newest sample (linear in between; before the newest ones,
-        extrapolated from the last two)."""
-        h = self.handles
+    @staticmethod
+    def _at(h: np.ndarray, back: float) -> np.ndarray:
+        """A history (N, depth, 2) ``back`` macros before its newest sample (linear in between; before the newest
+        ones, extrapolated from the last two)."""
         if back <= 0.0:
             return h[:, 0] + (-back) * (h[:, 0] - h[:, 1])
         i = int(np.floor(back))
@@ -299,12 +322,14 @@ class HandlerFollower:
         return np.where(moved, step, 0.0), turn
 
     def get_state(self) -> dict:
-        return {"handles": self.handles.copy(), "dog_prev": self.dog_prev.copy(), "path_xy": self.path_xy.copy(),
+        return {"handles": self.handles.copy(), "dogs": self.dogs.copy(), "path_xy": self.path_xy.copy(),
                 "path_heading": self.path_heading.copy()}
 
     def set_state(self, state: dict) -> None:
-        for name in ("handles", "dog_prev", "path_xy", "path_heading"):
+        for name in ("handles", "path_xy", "path_heading"):
             getattr(self, name)[...] = state[name]
+        # a checkpoint from before the dog's history kept only its newest position: what the handle's carry needs
+        self.dogs[...] = state["dogs"] if "dogs" in state else np.asarray(state["dog_prev"])[:, None, :]
 
 
 def handler_observation(follower: HandlerFollower, ids: np.ndarray, dog_xy: np.ndarray, heading: np.ndarray,

@@ -38,6 +38,7 @@ from guidedog.envs.handler import HandlerFollower, handler_observation, place_ha
 from guidedog.envs.layout import Layout, resolve_layout
 from guidedog.envs.lidar import LidarConfig
 from guidedog.envs.pedestrians import AGENT_RADIUS, PEDESTRIAN_RADIUS, BatchedRoutes
+from guidedog.envs.shield import HandlerShield
 from guidedog.envs.task import SETTLE_MACROS, split_options, start_heading
 from guidedog.envs.world import (
     CONTACT_KINDS,
@@ -210,6 +211,9 @@ class BatchedSimulator:
         self._control = np.zeros((n, self.steps_per_macro, self.model.nu))
         self.handler_cfg = self.world.handler_cfg
         self.follower = HandlerFollower(self.handler_cfg, n, self.gait.macro_duration) if self.handler_cfg.on else None
+        self.shield = HandlerShield.of(self.handler_cfg, self.gait.macro_duration, self.gait.arcs) \
+            if self.handler_cfg.handler_shield else None
+        self.shielded = np.zeros(n, dtype=bool)  # whose last macro the shield replaced
         self._obs: dict[str, np.ndarray] = {}
         self.profile = False  # when True, seconds per part of step() accumulate in self.timings
         self.timings: dict[str, float] = defaultdict(float)
@@ -449,6 +453,8 @@ class BatchedSimulator:
         if actions.dtype.kind not in "iu" or actions.min() < 0 or actions.max() >= self.gait.num_macros:
             raise ValueError(f"actions must be macro indices in [0, {self.gait.num_macros}), got {actions}")
         idx = self.index
+        if self.shield is not None:
+            actions, self.shielded = self.shield.choose(actions, self._shield_clearances())
         control = self._control
         noise = self._body_noise[np.arange(self.num_envs), np.minimum(self.steps, self._body_noise.shape[1] - 1)]
         control[:, :, idx.robot_ctrl], velocity = self.body.macro(actions, self._qpos[:, idx.robot_qpos],
@@ -479,6 +485,20 @@ class BatchedSimulator:
         self._observe(np.arange(self.num_envs), self._touched.any(axis=1), diverged=self._diverged(time_before),
                       record=record["sensordata"])
         return self.observation()
+
+    def _shield_clearances(self) -> np.ndarray:
+        """(N, M) the handler's predicted clearance for each sub-env's every macro (:mod:`guidedog.envs.shield`)."""
+        idx, h = self.index, self.index.handler
+        xy, quat = self.body.pose(self._qpos[:, idx.robot_qpos])
+        ids = np.arange(self.num_envs)
+
+        def walls(points):
+            world = np.broadcast_to(ids.reshape(-1, *([1] * (points.ndim - 2))), points.shape[:-1])
+            return wall_distance(points, self.routes.walls, self.layout.size, self.layout.cell_size, world=world)
+
+        return self.shield.clearances(self.previous_action, self._obs["collision"][:, 0], xy, heading_from_quat(quat),
+                                      self._qpos[:, h.qpos], self.follower, self._qpos[:, idx.ped_qpos],
+                                      self._qvel[:, idx.ped_qvel], PEDESTRIAN_RADIUS, walls)
 
     def _diverged(self, time_before: np.ndarray) -> np.ndarray:
         """Sub-envs whose physics broke down during the macro: a state that is not finite, a speed no body of

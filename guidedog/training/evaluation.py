@@ -131,7 +131,7 @@ def evaluated_config(run_dir: str | Path, body: str | None = None):
 
 def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None = None, seed: int | None = None,
              num_envs: int = 1, body: str | None = None, handler: bool | None = None,
-             mazes: Sequence[Layout] | None = None) -> LoadedRun:
+             mazes: Sequence[Layout] | None = None, shield: bool | None = None) -> LoadedRun:
     """Rebuild a run's env (on ``layout``, default the run's own; any layout of the same grid, also one it never
     saw; with ``body``, default the run's ``eval_body``: the quadruped, also for a policy trained on the fast
     body) and parts from its ``config.json``, and load ``checkpoints/<checkpoint>.pt`` into them. ``seed``
@@ -139,7 +139,8 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
     the handler (the run's own handler keys) in the world of a policy trained without one, its observation
     unchanged: how much the handler changes the task; ``False`` for a run trained with one is an error (its
     policy observes it). ``mazes`` (in place of ``layout`` and ``num_envs``): one sub-env per maze, sub-env i on
-    ``mazes[i]`` (see :func:`~guidedog.training.envs.build_env`)."""
+    ``mazes[i]`` (see :func:`~guidedog.training.envs.build_env`). ``shield`` (default the run's own) switches
+    the handler shield (:mod:`guidedog.envs.shield`) on or off: the same policy, with or without it."""
     check_checkpoint_name(checkpoint)
     algorithm, cfg = evaluated_config(run_dir, body)
     folder = RunFolder(run_dir)
@@ -148,6 +149,10 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
     elif handler is False and getattr(cfg, "handler", False):
         raise ValueError(f"{str(run_dir)!r} was trained with the handler and its policy observes it: evaluate it "
                          "with the handler (leave out handler=off)")
+    if shield is not None and bool(shield) != getattr(cfg, "handler_shield", False):
+        if shield and not getattr(cfg, "handler", False):
+            raise ValueError("shield=on needs the handler in the world (handler=on)")
+        cfg = dataclasses.replace(cfg, handler_shield=bool(shield))
     if mazes:
         world, num_envs = mazes[0], len(mazes)
     else:
@@ -166,20 +171,21 @@ def load_run(run_dir: str | Path, checkpoint: str = "last", layout: str | None =
 
 def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 100, layout: str | None = None,
                  seed: int | None = None, num_envs: int = 25, body: str | None = None,
-                 handler: bool | None = None) -> dict:
+                 handler: bool | None = None, shield: bool | None = None) -> dict:
     """``episodes`` greedy episodes from the fixed start of a run's restored policy (see :func:`load_run`);
     the result is also written to ``<run_dir>/eval/<layout>_<checkpoint>_s<seed>.json`` (``<layout>_fast_...``
     when the fast body walked, ``..._handler_...`` when the handler walked too)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs), body, handler)
+    run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs), body, handler, shield=shield)
     try:
         result = evaluate(run.env, run.parts.greedy, episodes, run.layout.shortest_path_length())
     finally:
         run.env.close()
     result = {"run_dir": str(run_dir), "algorithm": run.cfg.algorithm, "trained_on": run.cfg.layout,
               "layout": run.layout.name, "body": run.cfg.body, "handler": getattr(run.cfg, "handler", False),
-              "checkpoint": checkpoint, "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
+              "shield": getattr(run.cfg, "handler_shield", False), "checkpoint": checkpoint,
+              "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
     out = evaluation_json(run_dir, run.cfg, run.layout.name, checkpoint, run.seed)
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
@@ -189,7 +195,7 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
 
 def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes_count: int | None = None,
                  seed: int | None = None, body: str | None = None, handler: bool | None = None,
-                 num_envs: int = 25) -> dict:
+                 num_envs: int = 25, shield: bool | None = None) -> dict:
     """One greedy episode on each maze of the held-out set ``name`` (``heldout_static``, ``heldout_dynamic``),
     from its own start to its own goal: the generalisation measure (issue 15). Maze k runs with the env seed
     ``seed + k`` (default: the run's seed + 20000 + k). The mazes play ``num_envs`` at a time, as the sub-envs of
@@ -205,7 +211,8 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
     results = []
     for start in range(0, len(layouts), num_envs):
         chunk = layouts[start:start + num_envs]
-        run = load_run(run_dir, checkpoint, seed=first_seed + start, body=body, handler=handler, mazes=chunk)
+        run = load_run(run_dir, checkpoint, seed=first_seed + start, body=body, handler=handler, mazes=chunk,
+                       shield=shield)
         try:
             results += evaluate_episodes(run.env, run.parts.greedy, len(chunk))
         finally:
@@ -213,7 +220,8 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
     cfg, frames = run.cfg, run.state["counters"]["frames"]
     rows = [{"layout": maze.name, **episode} for maze, episode in zip(layouts, results, strict=True)]
     result = {"run_dir": str(run_dir), "algorithm": cfg.algorithm, "trained_on": cfg.layout, "layout": name,
-              "body": cfg.body, "handler": getattr(cfg, "handler", False), "checkpoint": checkpoint, "frames": frames,
+              "body": cfg.body, "handler": getattr(cfg, "handler", False),
+              "shield": getattr(cfg, "handler_shield", False), "checkpoint": checkpoint, "frames": frames,
               "seed": first_seed, **summarise(results, float("nan")), "mazes": rows}
     out = evaluation_json(run_dir, cfg, name, checkpoint, first_seed)
     out.parent.mkdir(exist_ok=True)
@@ -250,10 +258,11 @@ def evaluation_json(run_dir: str | Path, cfg, layout_name: str, checkpoint: str,
     """Where an evaluation of ``checkpoint`` on ``layout_name`` with env seed ``seed`` is written:
     ``<run_dir>/eval/<layout>[_fast][_handler]_<checkpoint>_s<seed>.json``, the tags naming what ``cfg``
     (as :func:`evaluated_config` gives it) put in the world beyond the layout."""
-    tag = _file_tag(cfg.body, getattr(cfg, "handler", False))
+    tag = _file_tag(cfg.body, getattr(cfg, "handler", False), getattr(cfg, "handler_shield", False))
     return Path(run_dir) / "eval" / f"{layout_name}{tag}_{checkpoint}_s{seed}.json"
 
 
-def _file_tag(body: str, handler: bool) -> str:
-    """What an evaluation file's name says beyond the layout: ``_fast`` (not the quadruped), ``_handler``."""
-    return ("" if body == "quadruped" else f"_{body}") + ("_handler" if handler else "")
+def _file_tag(body: str, handler: bool, shield: bool = False) -> str:
+    """What an evaluation file's name says beyond the layout: ``_fast`` (not the quadruped), ``_handler``,
+    ``_shield``."""
+    return ("" if body == "quadruped" else f"_{body}") + ("_handler" if handler else "") + ("_shield" if shield else "")
