@@ -221,3 +221,21 @@ def test_the_trajectory_picture_draws_the_handler_path(tmp_path):
     np.testing.assert_allclose(lines["handler"].get_xydata(), np.array(handler))
     ax.figure.savefig(tmp_path / "t.png")
     assert (tmp_path / "t.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("carry, drifts", [("dog", False), ("handle", True)])
+def test_a_handler_beside_a_standing_dog_settles(carry, drifts):
+    """The carry-on is the dog's velocity: a handler that stepped sideways beside a dog that stands still stops
+    there. Carried on at the handle's own velocity (the model before) it kept stepping: the handle pivots toward
+    the handler, so its own step moved the handle, and it followed that on, circling the dog."""
+    f = HandlerFollower(HandlerConfig(handler=True, handler_carry=carry), 1, 0.3)
+    dog = np.array([[0.0, 0.0]])
+    f.reset(np.array([0]), dog, np.array([[-0.7, 0.0]]))
+    handler = np.array([[-0.7, 0.05]])  # nudged 5 cm sideways (a bump)
+    path = 0.0
+    for _ in range(100):  # 30 s
+        step = f.commands(dog, np.zeros(1), handler) * 0.3
+        handler, path = handler + step, path + float(np.linalg.norm(step))
+    assert (path > 1.0) is drifts, path
+    if not drifts:
+        assert path < 0.1 and np.linalg.norm(handler) == pytest.approx(0.7, abs=0.01)

@@ -118,6 +118,9 @@ class Navigate(composer.Task):
         self._noise = np.zeros((self._events_cfg.time_limit if self._body.noisy else 1, 3))
         self._controls = np.zeros((self._steps_per_macro, 0))
         self._handler_cfg = self._world.handler_cfg
+        if self._handler_cfg.handler_shield:
+            raise ValueError("'handler_shield' runs in the batched simulator (BatchedSimulator, the TorchRL env), "
+                             "not in the dm_control task")
         self._follower = HandlerFollower(self._handler_cfg, 1, self._gait.macro_duration) if self._handler_cfg.on \
             else None
         self._handler_counts = self._handler_gaps = np.zeros((self._steps_per_macro, 0))
