@@ -10,8 +10,9 @@ batched simulator, set once per macro like the pedestrians' commands):
 
 - **Delayed harness** (after Kim et al. 2023): the handler walks toward where the handle's end was
   ``handler_lag`` seconds ago, carried on at the velocity the dog had then (a person who feels the handle late and
-  expects it to keep moving), at most ``handler_speed`` m/s. (``handler_carry="handle"``, the model before the
-  twenty-third session, carried it on at the handle's own velocity. The handle pivots toward the handler, so the
+  expects it to keep moving; the dog's part of the handle's motion: its step, and the swing its walk gave the
+  handle), at most ``handler_speed`` m/s. (``handler_carry="handle"``, the model before the twenty-third session,
+  carried it on at the handle's own velocity. The handle pivots toward the handler, so the
   handler's own sideways step moved the handle, which it then followed on: beside a dog that stood still it kept
   circling it at a few cm/s until a wall or a pedestrian stopped it.) So in a steady walk it keeps the harness length
   exactly, and the delay shows where the dog changes what it does: the harness goes taut for a moment when
@@ -240,9 +241,9 @@ class HandlerFollower:
     """The delayed-harness follower for ``num_envs`` dogs (module docstring): per-sub-env state and the velocity
     command of each macro, vectorised over sub-envs.
 
-    State: the handle end's and the dog's positions at the last macro starts (newest first, as deep as the lag
-    needs; the newest dog position also says how far it walked: the handle's swing), and the handler's path so
-    far (the last point and heading it was measured at: smoothness)."""
+    State: the handle end's positions at the last macro starts and the dog's part of each one's motion (newest
+    first, as deep as the lag needs), the dog's position at the last macro start (how far it walked: the handle's
+    swing), and the handler's path so far (the last point and heading it was measured at: smoothness)."""
 
     def __init__(self, cfg: HandlerConfig, num_envs: int, macro_duration: float):
         self.cfg, self.num_envs, self.dt = cfg, int(num_envs), float(macro_duration)
@@ -251,7 +252,8 @@ class HandlerFollower:
         self.back = cfg.handler_lag / self.dt - 1.0
         depth = max(3, int(np.floor(max(self.back + 1.0, 0.0))) + 2)
         self.handles = np.zeros((self.num_envs, depth, 2))
-        self.dogs = np.zeros((self.num_envs, depth, 2))
+        self.carries = np.zeros((self.num_envs, depth, 2))  # what the dog moved the handle by, each macro
+        self.dog_prev = np.zeros((self.num_envs, 2))
         self.path_xy = np.zeros((self.num_envs, 2))
         self.path_heading = np.full(self.num_envs, np.nan)
 
@@ -259,7 +261,8 @@ class HandlerFollower:
         """Sub-envs ``ids`` start an episode: the handle has always been where the handler stands."""
         ids = np.asarray(ids, dtype=np.int64)
         self.handles[ids] = np.asarray(handler_xy, dtype=float)[:, None, :]
-        self.dogs[ids] = np.asarray(dog_xy, dtype=float)[:, None, :]
+        self.carries[ids] = 0.0
+        self.dog_prev[ids] = dog_xy
         self.path_xy[ids] = handler_xy
         self.path_heading[ids] = np.nan
 
@@ -274,15 +277,19 @@ class HandlerFollower:
         # swing the handle toward the handler's side, by at most side_rate radians per metre the dog walked forward
         # (beyond SWING_DEADBAND a macro: a dog that waits or turns in place, its gait jittering, swings nothing)
         forward = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-        walked = np.maximum(((dog_xy - self.dogs[:, 0]) * forward).sum(axis=-1) - SWING_DEADBAND, 0.0)
+        walked = np.maximum(((dog_xy - self.dog_prev) * forward).sum(axis=-1) - SWING_DEADBAND, 0.0)
         angle = np.arctan2(u[:, 0] * side[:, 1] - u[:, 1] * side[:, 0], (u * side).sum(axis=-1))
         turn = np.clip(angle, -cfg.handler_side_rate * walked, cfg.handler_side_rate * walked)
         c, s = np.cos(turn), np.sin(turn)
         u = np.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], axis=-1)
+        # the dog's part of the handle's motion: the last handle, carried by the dog's step and swung as it walked
+        last = self.handles[:, 0] - self.dog_prev
+        moved = dog_xy + np.stack([c * last[:, 0] - s * last[:, 1], s * last[:, 0] + c * last[:, 1]], axis=-1)
+        self.carries[:, 1:] = self.carries[:, :-1].copy()
+        self.carries[:, 0] = moved - self.handles[:, 0]
         self.handles[:, 1:] = self.handles[:, :-1].copy()
         self.handles[:, 0] = dog_xy + cfg.handler_length * u
-        self.dogs[:, 1:] = self.dogs[:, :-1].copy()
-        self.dogs[:, 0] = dog_xy
+        self.dog_prev[...] = dog_xy
         step = self.delayed_handle() - handler_xy
         length = np.linalg.norm(step, axis=-1, keepdims=True)
         reach = cfg.handler_speed * self.dt
@@ -292,8 +299,10 @@ class HandlerFollower:
         """(N, 2) where the handler aims to be at this macro's end: where the handle's end was ``handler_lag``
         seconds before, carried on for ``handler_lag`` at the dog's velocity then (``handler_carry="handle"``: the
         handle's own)."""
-        carried = self.dogs if self.cfg.handler_carry == "dog" else self.handles
-        velocity = self._at(carried, self.back) - self._at(carried, self.back + 1.0)  # metres a macro
+        if self.cfg.handler_carry == "dog":
+            velocity = self._at(self.carries, self.back)  # metres a macro
+        else:
+            velocity = self._at(self.handles, self.back) - self._at(self.handles, self.back + 1.0)
         return self._at(self.handles, self.back) + (self.cfg.handler_lag / self.dt) * velocity
 
     @staticmethod
@@ -322,14 +331,17 @@ class HandlerFollower:
         return np.where(moved, step, 0.0), turn
 
     def get_state(self) -> dict:
-        return {"handles": self.handles.copy(), "dogs": self.dogs.copy(), "path_xy": self.path_xy.copy(),
+        return {"handles": self.handles.copy(), "carries": self.carries.copy(), "dog_prev": self.dog_prev.copy(),
+                "path_xy": self.path_xy.copy(),
                 "path_heading": self.path_heading.copy()}
 
     def set_state(self, state: dict) -> None:
-        for name in ("handles", "path_xy", "path_heading"):
+        for name in ("handles", "dog_prev", "path_xy", "path_heading"):
             getattr(self, name)[...] = state[name]
-        # a checkpoint from before the dog's history kept only its newest position: what the handle's carry needs
-        self.dogs[...] = state["dogs"] if "dogs" in state else np.asarray(state["dog_prev"])[:, None, :]
+        # a checkpoint from before handler_carry (whose runs carry the handle's own motion on): the handle's steps
+        h = np.asarray(state["handles"])
+        self.carries[...] = state["carries"] if "carries" in state else np.concatenate(
+            [h[:, :-1] - h[:, 1:], np.zeros_like(h[:, :1])], axis=1)
 
 
 def handler_observation(follower: HandlerFollower, ids: np.ndarray, dog_xy: np.ndarray, heading: np.ndarray,
