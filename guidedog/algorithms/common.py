@@ -167,8 +167,9 @@ class NavigationConfig(RunConfig):
 
     def with_handler(self) -> NavigationConfig:
         """This config with the handler in the world and the policy's observation unchanged: how a policy trained
-        without one is evaluated with one (``guidedog eval RUN handler=on``)."""
-        return dataclasses.replace(self, handler=True, handler_observation=False)
+        without one is evaluated with one (``guidedog eval RUN handler=on``), today's model of it (a run saved before
+        ``handler_carry`` loads the old model, which only its own handler runs need)."""
+        return dataclasses.replace(self, handler=True, handler_observation=False, handler_carry=_HANDLER.handler_carry)
 
 
 def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | None = None) -> list:
