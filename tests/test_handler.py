@@ -239,3 +239,22 @@ def test_a_handler_beside_a_standing_dog_settles(carry, drifts):
     assert (path > 1.0) is drifts, path
     if not drifts:
         assert path < 0.1 and np.linalg.norm(handler) == pytest.approx(0.7, abs=0.01)
+
+
+def test_a_run_saved_before_handler_carry_keeps_its_handler_model(tmp_path):
+    """A handler run saved before the key walks the model it trained in; a run without a handler, evaluated with
+    one, gets today's."""
+    import json
+
+    from guidedog.algorithms.ppo import PPOConfig
+    from guidedog.config import config_json, load_config
+
+    for handler in (True, False):
+        data = json.loads(config_json(PPOConfig(handler=handler)))
+        del data["handler_carry"], data["handler_shield"], data["shield_horizon"], data["shield_margin"]
+        (tmp_path / "config.json").write_text(json.dumps(data))
+        cfg = load_config(PPOConfig, tmp_path / "config.json")
+        assert cfg.handler_carry == "handle" and cfg.handler_shield is False
+        if not handler:  # guidedog eval RUN handler=on
+            assert cfg.with_handler().handler_carry == "dog"
+    assert PPOConfig().handler_carry == "dog"
