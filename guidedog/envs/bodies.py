@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from guidedog.envs.events import rotate
 from guidedog.envs.fast_body import SUBSTEPS, FastBody, FastMotion
 from guidedog.envs.gait import GaitConfig, Macro, control_tables
 from guidedog.envs.robot import Quadruped
@@ -100,9 +101,7 @@ class FastBodyDriver:
         ``qpos`` (N, 3) the joints at the macro's start, ``previous`` (N,) the macro before, ``normals`` (N, 3)
         the episode's standard-normal draws for this macro, ``contact`` (N,) whether the macro before collided."""
         move = self.motion.displacement(previous, actions, normals, contact)  # (N, 3) forward, lateral, yaw
-        c, s = np.cos(qpos[:, 2]), np.sin(qpos[:, 2])
-        velocity = np.stack([c * move[:, 0] - s * move[:, 1], s * move[:, 0] + c * move[:, 1], move[:, 2]],
-                            axis=-1) / self.gait.macro_duration
+        velocity = np.concatenate([rotate(move[:, :2], qpos[:, 2]), move[:, 2:]], axis=-1) / self.gait.macro_duration
         return np.repeat(velocity[:, None, :], self.steps_per_macro, axis=1), velocity
 
     def wait_controls(self) -> np.ndarray:

@@ -60,6 +60,12 @@ def egocentric(vectors_xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return np.stack([c * vx + s * vy, -s * vx + c * vy], axis=-1)
 
 
+def rotate(vectors_xy: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate ``(B, ..., 2)`` vectors counter-clockwise by each row's ``angle`` (radians): a robot-frame vector
+    into the world frame by its heading, the inverse of :func:`egocentric`."""
+    return egocentric(vectors_xy, -np.asarray(angle, dtype=float))
+
+
 def lidar_directions(num_beams: int, heading: np.ndarray) -> np.ndarray:
     """Unit ray directions ``(B, num_beams, 3)`` of a horizontal 360-degree fan; beam 0 points forward,
     beams go counter-clockwise."""

@@ -8,20 +8,19 @@ pedestrians stop it by real MuJoCo contacts), joined to the dog by a harness of 
 The model (one vectorised numpy controller, :class:`HandlerFollower`, shared by the dm_control task and the
 batched simulator, set once per macro like the pedestrians' commands):
 
-- **Delayed harness** (after Kim et al. 2023): the handler walks toward where the handle's end was
-  ``handler_lag`` seconds ago, carried on at the velocity the dog had then (a person who feels the handle late and
-  expects it to keep moving; the dog's part of the handle's motion: its step, and the swing its walk gave the
-  handle), at most ``handler_speed`` m/s. (``handler_carry="handle"``, the model before the twenty-third session,
-  carried it on at the handle's own velocity. The handle pivots toward the handler, so the
-  handler's own sideways step moved the handle, which it then followed on: beside a dog that stood still it kept
-  circling it at a few cm/s until a wall or a pedestrian stopped it.) So in a steady walk it keeps the harness length
-  exactly, and the delay shows where the dog changes what it does: the harness goes taut for a moment when
-  the dog sets off, the handler overshoots when it stops, and keeps going the old way for a moment after a
-  turn. The handle is rigid in length and pivots where it meets the harness: its end lies ``handler_length``
-  from the dog along the line to the handler, turned toward the handler's side of the dog (``handler_side``:
-  behind, left or right, 45 degrees behind abeam) by up to ``handler_side_rate`` radians per metre the dog
-  walks forward. So a turn in place leaves the handler where it stands, and a walk pulls it in behind, cutting corners
-  as a towed body does.
+- **Delayed harness** (after Kim et al. 2023): the handler walks toward where the handle's end was ``handler_lag``
+  seconds ago, carried on at the dog's part of the handle's motion then (its step, and the swing its walk gave the
+  handle: a person who feels the handle late and expects it to keep moving), at most ``handler_speed`` m/s.
+  (``handler_carry="handle"``, the model before the twenty-third session, carried it on at the handle's own
+  velocity. The handle pivots toward the handler, so the handler's own sideways step moved the handle, which it then
+  followed on: beside a dog that stood still it kept circling it at a few cm/s until a wall or a pedestrian stopped
+  it.) So in a steady walk it keeps the harness length exactly, and the delay shows where the dog changes what it
+  does: the harness goes taut for a moment when the dog sets off, the handler overshoots when it stops, and keeps
+  going the old way for a moment after a turn. The handle is rigid in length and pivots where it meets the harness:
+  its end lies ``handler_length`` from the dog along the line to the handler, turned toward the handler's side of
+  the dog (``handler_side``: behind, left or right, 45 degrees behind abeam) by up to ``handler_side_rate`` radians
+  per metre the dog walks forward. So a turn in place leaves the handler where it stands, and a walk pulls it in
+  behind, cutting corners as a towed body does.
 - **Taut or slack** (Xiao et al. 2021): the harness is a MuJoCo spatial tendon from the dog's IMU site to the
   handler, a spring with a dead band: slack up to ``handler_length``, beyond it a pull of
   ``handler_stiffness`` newtons per metre on both (DeFazio et al. 2023 measure such tug forces). The stretch
@@ -42,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from dm_control import composer, mjcf
 
-from guidedog.envs.events import HANDLER_EVENT_KEYS, detect_handler_events, egocentric
+from guidedog.envs.events import HANDLER_EVENT_KEYS, detect_handler_events, egocentric, rotate
 from guidedog.envs.robot import ROBOT_GEOM_GROUP
 
 HANDLER_SIDES = ("behind", "left", "right")
@@ -280,11 +279,9 @@ class HandlerFollower:
         walked = np.maximum(((dog_xy - self.dog_prev) * forward).sum(axis=-1) - SWING_DEADBAND, 0.0)
         angle = np.arctan2(u[:, 0] * side[:, 1] - u[:, 1] * side[:, 0], (u * side).sum(axis=-1))
         turn = np.clip(angle, -cfg.handler_side_rate * walked, cfg.handler_side_rate * walked)
-        c, s = np.cos(turn), np.sin(turn)
-        u = np.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], axis=-1)
+        u = rotate(u, turn)
         # the dog's part of the handle's motion: the last handle, carried by the dog's step and swung as it walked
-        last = self.handles[:, 0] - self.dog_prev
-        moved = dog_xy + np.stack([c * last[:, 0] - s * last[:, 1], s * last[:, 0] + c * last[:, 1]], axis=-1)
+        moved = dog_xy + rotate(self.handles[:, 0] - self.dog_prev, turn)
         self.carries[:, 1:] = self.carries[:, :-1].copy()
         self.carries[:, 0] = moved - self.handles[:, 0]
         self.handles[:, 1:] = self.handles[:, :-1].copy()
@@ -297,8 +294,8 @@ class HandlerFollower:
 
     def delayed_handle(self) -> np.ndarray:
         """(N, 2) where the handler aims to be at this macro's end: where the handle's end was ``handler_lag``
-        seconds before, carried on for ``handler_lag`` at the dog's velocity then (``handler_carry="handle"``: the
-        handle's own)."""
+        seconds before, carried on for ``handler_lag`` at the dog's part of the handle's motion then (its step and
+        the swing its walk gave; ``handler_carry="handle"``: the handle's own motion)."""
         if self.cfg.handler_carry == "dog":
             velocity = self._at(self.carries, self.back)  # metres a macro
         else:

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from guidedog.envs.events import rotate
 from guidedog.envs.fast_body import FastMotion
 from guidedog.envs.gait import Macro
 from guidedog.envs.handler import HandlerConfig, HandlerFollower
@@ -72,11 +73,8 @@ class HandlerShield:
         ``ped_xy`` / ``ped_vel`` (N, P, 2), ``wall_clearance(points (N, M, K, 2)) -> (N, M, K)`` metres to the
         nearest wall."""
         n, m, dt = len(dog_xy), self.num_macros, self.macro_duration
-        model = HandlerFollower(self.cfg, n * m, dt)
-        state = follower.get_state()
-        model.handles[...] = np.repeat(state["handles"], m, axis=0)
-        model.carries[...] = np.repeat(state["carries"], m, axis=0)
-        model.dog_prev[...] = np.repeat(state["dog_prev"], m, axis=0)
+        model = HandlerFollower(self.cfg, n * m, dt)  # the world's follower, one copy per (sub-env, macro)
+        model.set_state({k: np.repeat(v, m, axis=0) for k, v in follower.get_state().items()})
         dog = np.repeat(np.asarray(dog_xy, dtype=float), m, axis=0)
         heading = np.repeat(np.asarray(yaw, dtype=float), m, axis=0)
         handler = np.repeat(np.asarray(handler_xy, dtype=float), m, axis=0)
@@ -85,10 +83,10 @@ class HandlerShield:
         dog, heading = self._move(dog, heading, np.repeat(previous, m), macros, np.repeat(contact, m))
         wait = np.full(n * m, int(Macro.WAIT))
         points = []
+        t = np.arange(1, self.substeps + 1) / self.substeps
         for k in range(1, self.horizon):
             start = handler
             handler = handler + model.commands(dog, heading, handler) * dt
-            t = np.arange(1, self.substeps + 1) / self.substeps
             points.append((start[:, None] + t[None, :, None] * (handler - start)[:, None], k + t))
             dog, heading = self._move(dog, heading, macros if k == 1 else wait, wait, np.zeros(n * m, bool))
         path = np.concatenate([p for p, _ in points], axis=1).reshape(n, m, -1, 2)  # (N, M, K, 2)
@@ -102,9 +100,7 @@ class HandlerShield:
 
     def _move(self, xy, heading, previous, macros, contact):
         move = self.motion.displacement(previous, macros, np.zeros((len(xy), 3)), contact)
-        c, s = np.cos(heading), np.sin(heading)
-        step = np.stack([c * move[:, 0] - s * move[:, 1], s * move[:, 0] + c * move[:, 1]], axis=-1)
-        return xy + step, heading + move[:, 2]
+        return xy + rotate(move[:, :2], heading), heading + move[:, 2]
 
     def choose(self, actions: np.ndarray, clearance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the macros to play (N,), which were replaced (N,) bool): a macro that keeps ``margin`` of clearance is

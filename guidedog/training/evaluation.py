@@ -174,7 +174,7 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
                  handler: bool | None = None, shield: bool | None = None) -> dict:
     """``episodes`` greedy episodes from the fixed start of a run's restored policy (see :func:`load_run`);
     the result is also written to ``<run_dir>/eval/<layout>_<checkpoint>_s<seed>.json`` (``<layout>_fast_...``
-    when the fast body walked, ``..._handler_...`` when the handler walked too)."""
+    when the fast body walked, ``..._handler_...`` when the handler walked too, ``..._shield_...`` with the shield)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     run = load_run(run_dir, checkpoint, layout, seed, min(episodes, num_envs), body, handler, shield=shield)
@@ -256,7 +256,7 @@ def default_seed(cfg) -> int:
 
 def evaluation_json(run_dir: str | Path, cfg, layout_name: str, checkpoint: str, seed: int) -> Path:
     """Where an evaluation of ``checkpoint`` on ``layout_name`` with env seed ``seed`` is written:
-    ``<run_dir>/eval/<layout>[_fast][_handler]_<checkpoint>_s<seed>.json``, the tags naming what ``cfg``
+    ``<run_dir>/eval/<layout>[_fast][_handler][_shield]_<checkpoint>_s<seed>.json``, the tags naming what ``cfg``
     (as :func:`evaluated_config` gives it) put in the world beyond the layout."""
     tag = _file_tag(cfg.body, getattr(cfg, "handler", False), getattr(cfg, "handler_shield", False))
     return Path(run_dir) / "eval" / f"{layout_name}{tag}_{checkpoint}_s{seed}.json"
