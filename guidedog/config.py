@@ -107,6 +107,9 @@ class RunConfig(Validated):
     snapshots: bool = option(False, "also keep the policy of every periodic evaluation, weights only, as "
                                     "checkpoints/frames_<N>.pt: a learning curve on other mazes (guidedog eval "
                                     "RUN checkpoint=frames_<N>) without peeking during training")
+    average_from: int = option(0, "the final policy (last.pt) is the mean of the weights after every update from "
+                                  "this many frames on (weight averaging; docs/handler.md); periodic evaluations "
+                                  "see the weights as they are (0: the last weights)", minimum=0)
     time_limit: int = option(600, "macro-steps per episode before a timeout (evaluation always uses it)", minimum=1)
     train_time_limit: int = option(0, "macro-steps per training episode before a timeout (0: time_limit); "
                                       "shorter episodes mean more (curriculum) starts for the same frames",
@@ -124,6 +127,9 @@ class RunConfig(Validated):
         if self.collector == "ray" and self.num_workers > 1:
             raise ConfigError(f"collector=ray with num_workers={self.num_workers}: each Ray collector steps num_envs "
                               "robots in one actor; ask for more actors with num_collectors")
+        if self.average_from > self.total_frames:
+            raise ConfigError(f"config key 'average_from' ({self.average_from}) is past total_frames "
+                              f"({self.total_frames}): no update would be averaged")
         if self.collector == "local" and self.num_collectors > 1:
             raise ConfigError(f"num_collectors={self.num_collectors} needs collector=ray (local collection in "
                               "several processes: num_workers)")

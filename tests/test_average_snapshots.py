@@ -4,9 +4,9 @@ import json
 
 import pytest
 import torch
+from scripts import load_benchmark  # tests/scripts.py
 
 from guidedog.training.checkpoint import load_checkpoint, save_checkpoint
-from tests.scripts import load_benchmark
 
 average_snapshots = load_benchmark("average_snapshots")
 

@@ -36,6 +36,7 @@ from guidedog.training.hooks import (
     RecordsHook,
     ResetProbability,
     SummaryHook,
+    WeightAverageHook,
 )
 from guidedog.training.run_folder import RunFolder, RunFolderError
 from guidedog.training.trainer import Trainer
@@ -134,6 +135,7 @@ def assemble(cfg, family: str, folder: RunFolder, layout, world, env, parts,
         RecordsHook(folder.path / "episodes.csv", cfg.algorithm, layout.name, cfg.seed, route_length,
                     handler=getattr(cfg, "handler", False)),
         ProgressHook(f"{cfg.algorithm} {layout.name}", enabled=cfg.progress),
+        *([WeightAverageHook(parts.modules, cfg.average_from)] if cfg.average_from else []),  # before the final eval
         EvaluationHook(eval_env, parts.greedy, cfg.eval_episodes, cfg.eval_every, route_length,
                        folder.path / "evaluations.csv"),
         *user_hooks,

@@ -9,8 +9,9 @@ from guidedog.training.hooks.progress import ProgressHook
 from guidedog.training.hooks.records import RecordsHook
 from guidedog.training.hooks.scheduled_input import ScheduledInput, ScheduleHook
 from guidedog.training.hooks.summary import SummaryHook, format_summary
+from guidedog.training.hooks.weight_average import WeightAverageHook
 from guidedog.training.trainer import Hook
 
 __all__ = ["RESET_PROBABILITY", "CheckpointHook", "CurriculumHook", "EndOnHook", "EndOnSwitch", "EvaluationHook",
            "Hook", "LoggerHook", "ProgressHook", "RecordsHook", "ResetProbability", "ScheduleHook",
-           "ScheduledInput", "SummaryHook", "format_summary"]
+           "ScheduledInput", "SummaryHook", "WeightAverageHook", "format_summary"]
