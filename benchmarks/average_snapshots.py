@@ -9,8 +9,9 @@ averaging") steady a final policy that swings from one evaluation to the next?
 Every floating-point tensor of every module is the mean over the snapshots taken at ``--from-frames`` or later
 (``RUN/checkpoints/frames_<N>.pt``); the rest (counters, meta) is the last snapshot's. ``--out`` (default
 ``RUN_avg``) gets RUN's ``config.json`` and the average as ``checkpoints/last.pt``; it must not exist yet, so no
-evaluation already written there is replaced. An offline measure, not a training feature: the average is made
-from weights the run saved, after it ended.
+evaluation already written there is replaced. An offline measure, made after a run ended from the weights it
+saved; the training option ``average_from`` (:class:`guidedog.training.hooks.WeightAverageHook`) averages every
+update instead, during the run.
 """
 
 from __future__ import annotations
@@ -23,18 +24,17 @@ from pathlib import Path
 import torch
 
 from guidedog.errors import one_line_errors
-from guidedog.training.checkpoint import load_checkpoint, save_checkpoint
+from guidedog.training.checkpoint import load_checkpoint, save_checkpoint, snapshots
 
 
-def snapshots(run: Path, start: int) -> list[Path]:
+def late_snapshots(run: Path, start: int) -> list[Path]:
     """RUN's snapshot files of ``start`` frames or more, oldest first; an error names what is missing."""
     if not (run / "config.json").is_file():
         raise ValueError(f"{str(run)!r} is not a run folder (no config.json)")
-    found = sorted((int(p.stem.removeprefix("frames_")), p) for p in (run / "checkpoints").glob("frames_*.pt")
-                   if p.stem.removeprefix("frames_").isdigit())
+    found = snapshots(run)
     if not found:
         raise ValueError(f"{str(run)!r} has no snapshots (checkpoints/frames_<N>.pt): train it with "
-                                "snapshots=true")
+                         "snapshots=true")
     late = [p for n, p in found if n >= start]
     if not late:
         raise ValueError(f"--from-frames {start}: the last snapshot of {str(run)!r} is at {found[-1][0]} frames")
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     with one_line_errors():
         if out.exists():
             raise ValueError(f"{str(out)!r} exists: give another --out (nothing there is replaced)")
-        paths = snapshots(args.run, args.from_frames)
+        paths = late_snapshots(args.run, args.from_frames)
         state = average(paths)
         state.pop("format", None)  # save_checkpoint writes its own
         (out / "checkpoints").mkdir(parents=True)

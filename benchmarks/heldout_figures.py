@@ -28,6 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from guidedog.envs import mazes  # noqa: E402
 from guidedog.envs.draw import draw_layout  # noqa: E402
+from guidedog.training.checkpoint import snapshots  # noqa: E402
 from guidedog.training.evaluation import evaluate_set, load_run, written_evaluation  # noqa: E402
 from guidedog.training.media import greedy_episode, outcome  # noqa: E402
 
@@ -67,8 +68,7 @@ def trajectories(run: Path, set_name: str, count: int, body: str, out: Path) -> 
 
 def curve(run: Path, set_name: str, count: int, body: str, out: Path) -> Path:
     """Held-out success and collision-free success of every snapshot and of last.pt, against frames."""
-    names = sorted((p.stem for p in (run / "checkpoints").glob("frames_*.pt")),
-                   key=lambda n: int(n.split("_")[1]))
+    names = [p.stem for _, p in snapshots(run)]
     if not names:
         raise SystemExit(f"error: {run} kept no snapshots (train it with snapshots=true)")
     points = []

@@ -61,6 +61,13 @@ def check_checkpoint_name(name: str) -> str:
     return name
 
 
+def snapshots(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """A run folder's kept snapshots (``checkpoints/frames_<N>.pt``, ``snapshots=true``) as ``(N, path)``, oldest
+    first; empty when it kept none."""
+    return sorted((int(p.stem.removeprefix("frames_")), p) for p in (Path(run_dir) / "checkpoints").glob("frames_*.pt")
+                  if SNAPSHOT.fullmatch(p.stem))
+
+
 def checkpoint_path(path: str | Path, name: str = "last") -> Path:
     """A run folder's ``checkpoints/<name>.pt``, or ``path`` itself when it is a file."""
     path = Path(path)
