@@ -83,6 +83,9 @@ def main(argv=None) -> int:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every run")
     parser.add_argument("--finetune-set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="overrides for the second stage only (after --set), e.g. end_on=[handler_collision]")
+    parser.add_argument("--only", type=int, nargs="*", default=None, metavar="SEED",
+                        help="train and score only these of the seeds (parallel workers; a later call without it "
+                             "reads their results back)")
     parser.add_argument("--warmup-frames", type=int, default=600_000,
                         help="macro-steps of the first stage, without the handler's reward terms (0: none)")
     args = parser.parse_args(argv)
@@ -90,11 +93,14 @@ def main(argv=None) -> int:
     name = Path(args.recipe).stem
     rows: dict[str, list[dict]] = {}
     for seed in range(args.seeds):
+        if args.only is not None and seed not in args.only:
+            continue
         run_dir = out / f"{name}_s{seed}"
         start = []
         if args.warmup_frames > 0:
             warmup = out / f"{name}_s{seed}_warmup"
-            off = [f"{key}=0" for key in HANDLER_REWARD_KEYS] + ["end_on=[]"]
+            # the warm-up's own final weights start the fine-tune: no averaging there
+            off = [f"{key}=0" for key in HANDLER_REWARD_KEYS] + ["end_on=[]", "average_from=0"]
             train_recipe(args.recipe, warmup, seed, [*args.set, *off, f"total_frames={args.warmup_frames}"])
             start = [f"init_from={warmup}"]
         train_recipe(args.recipe, run_dir, seed, [*args.set, *args.finetune_set, *start])
