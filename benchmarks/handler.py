@@ -36,7 +36,8 @@ from guidedog.analysis.processes import train_recipe  # noqa: E402
 from guidedog.analysis.statistics import iqm_ci  # noqa: E402
 from guidedog.training.evaluation import evaluate_run  # noqa: E402
 
-METRICS = ("success_rate", "collision_free_success_rate", "team_success_rate", "handler_collisions", "near_misses",
+METRICS = ("success_rate", "collision_free_success_rate", "team_success_rate", "handler_arrival_rate",
+           "handler_collisions", "near_misses",
            "handler_min_clearance", "handler_smoothness", "peak_tension")
 
 

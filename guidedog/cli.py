@@ -102,6 +102,7 @@ def cmd_eval(argv: list[str]) -> None:
             ("episodes", r["episodes"]), ("success", f"{r['success_rate']:.1%}"),
             ("collision-free success", f"{r['collision_free_success_rate']:.1%}"),
             *([("team success", f"{r['team_success_rate']:.1%}"),
+               ("handler arrived (dog at the goal)", f"{r['handler_arrival_rate']:.1%}"),
                ("handler collisions / episode", f"{r['handler_collisions']:.2f}"),
                ("near misses / episode", f"{r['near_misses']:.2f}"),
                ("handler min clearance", f"{r['handler_min_clearance']:.3f} m"),

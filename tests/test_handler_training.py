@@ -25,7 +25,7 @@ from guidedog.training.envs import world_options
 
 TINY = ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "media=false", "total_frames=256",
         "frames_per_batch=128", "minibatch_size=64", "epochs=1", "curriculum_start=0.9", "curriculum_end=0.5",
-        "curriculum_frames=100"]
+        "curriculum_frames=100", "average_from=128"]  # the recipe averages the second half's weights
 
 
 
@@ -71,6 +71,13 @@ def test_the_reward_terms_and_the_team_statistics():
     out = HandlerReward(collision=-1.0, clearance=-2.0, margin=0.3, tension=-0.5, near_miss=-0.1)._step(
         td, next_td.clone())
     np.testing.assert_allclose(out["reward"].numpy()[:, 0], [-1 - 2 * 0.25 - 0.5 * 0.2, -0.1], rtol=1e-6)
+    # the arrival term pays only where the dog reached the goal with its handler near it
+    arrived = next_td.clone().update({"reached_goal": torch.tensor([[True], [True]]),
+                                      "handler_at_goal": torch.tensor([[False], [True]])})
+    out = HandlerReward(arrival=5.0)._step(td, arrived)
+    np.testing.assert_allclose(out["reward"].numpy()[:, 0], [0.0, 5.0])
+    with pytest.raises(KeyError, match="handler_at_goal"):
+        HandlerReward(arrival=5.0)._step(td, next_td.clone().update({"reached_goal": torch.ones(2, 1).bool()}))
     # the statistics through a real rollout: counts of the handler's events, team arrival only with the goal
     tenv = env.append_transform(stats)
     td = tenv.reset()
@@ -98,7 +105,7 @@ def test_the_recipe_composes_the_same_run_as_train_and_resumes(tmp_path):
     assert 0.0 <= final["team_success_rate"] <= final["success_rate"] <= 1.0 and "handler_collisions" in final
     saved = json.loads((tmp_path / "recipe" / "config.json").read_text())
     assert saved["handler"] is True and saved["handler_clearance_reward"] == -1.0
-    assert list(saved["observation_keys"])[-4:] == list(HANDLER_OBSERVATION_KEYS)
+    assert list(saved["observation_keys"])[-5:] == ["handler_clearance", *HANDLER_OBSERVATION_KEYS]
     again = recipe.main([f"resume={tmp_path / 'recipe'}", "total_frames=384"])
     assert again.frames >= 384
 
@@ -170,8 +177,10 @@ def test_the_benchmark_trains_evaluates_and_tables_at_tiny_size(plain_run, tmp_p
     assert len(json.loads((out / "baseline.json").read_text())) == 2  # with and without the handler
     warmup = json.loads((out / "ppo_handler_s0_warmup" / "config.json").read_text())
     assert warmup["handler_collision_reward"] == 0 and warmup["total_frames"] == 128 and warmup["end_on"] == []
+    assert warmup["average_from"] == 0  # the fine-tune starts from the warm-up's own last weights
     second = json.loads((out / "ppo_handler_s0" / "config.json").read_text())
     assert second["init_from"].endswith("_warmup") and second["end_on"] == ["handler_collision"]
+    assert second["average_from"] == 128
     stamp = (out / "baseline.json").stat().st_mtime_ns
     assert bench["main"](args) == 0  # resumable: the finished run and its evaluations are read back
     assert (out / "baseline.json").stat().st_mtime_ns == stamp

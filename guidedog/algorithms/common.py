@@ -25,8 +25,9 @@ from guidedog.envs.transforms import (
 _HANDLER = HandlerConfig()  # the handler's defaults, the world's own
 HANDLER_EVENTS = ("handler_collision", "near_miss")
 END_ON_EVENTS = ("collision", *HANDLER_EVENTS)  # the bool events end_on may end a training episode at
+# the weights of HandlerReward's terms (all 0: no transform)
 HANDLER_REWARD_KEYS = ("handler_collision_reward", "handler_clearance_reward", "handler_tension_reward",
-                       "handler_near_miss_reward")  # the weights of HandlerReward's terms (all 0: no transform)
+                       "handler_near_miss_reward", "handler_arrival_reward")
 
 
 @dataclass
@@ -120,6 +121,9 @@ class NavigationConfig(RunConfig):
     handler_tension_reward: float = option(0.0, "handler: reward per metre of harness stretch (0: off)")
     handler_near_miss_reward: float = option(0.0, "handler: reward on each macro with a near miss (a pedestrian "
                                                   "within near_miss_distance of the handler; 0: off)")
+    handler_arrival_reward: float = option(0.0, "handler: reward on reaching the goal with the handler within "
+                                                "handler_length + arrival_margin of it, as team success needs "
+                                                "(0: off)")
     end_on: tuple[str, ...] = option((), "training episodes also end (terminated, as a failure) at the first macro "
                                          "with any of these events: collision | handler_collision (handler on) | "
                                          "near_miss (handler on); evaluations play whole episodes. Empty: off",
@@ -198,7 +202,7 @@ def observation_transforms(cfg: NavigationConfig) -> list:
 def handler_reward(cfg: NavigationConfig) -> HandlerReward:
     """The handler's reward terms with the config's weights (put after the dog's reward)."""
     return HandlerReward(cfg.handler_collision_reward, cfg.handler_clearance_reward, cfg.handler_clearance_margin,
-                         cfg.handler_tension_reward, cfg.handler_near_miss_reward)
+                         cfg.handler_tension_reward, cfg.handler_near_miss_reward, cfg.handler_arrival_reward)
 
 
 def reward_transform(cfg: NavigationConfig, layout):

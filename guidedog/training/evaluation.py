@@ -64,7 +64,8 @@ def evaluate_episodes(env, policy, episodes: int, frames_hook=None) -> list[dict
 
 def summarise(results: list[dict], route_length: float) -> dict:
     """Aggregate per-episode statistics into the evaluation metrics; with the handler's statistics also
-    ``team_success_rate`` (the dog at the goal, the handler near it then, no handler collision), the handler's
+    ``team_success_rate`` (the dog at the goal, the handler near it then, no handler collision),
+    ``handler_arrival_rate`` (the dog at the goal, the handler near it then, collisions or not), the handler's
     collisions and near misses per episode, its minimum clearance, path smoothness (rad/m) and peak tension
     (m), each a mean over episodes."""
     if not results:
@@ -97,6 +98,8 @@ def _handler_summary(results: list[dict], success: np.ndarray) -> dict:
     smoothness = np.where(path > 0, arr["handler_turning"] / np.maximum(path, 1e-12), np.nan)
     return {
         "team_success_rate": float(team_success(success, arr["team_arrived"], arr["handler_collisions"]).mean()),
+        # the dog at the goal with its handler near it, collisions or not: what team success lacks besides them
+        "handler_arrival_rate": float((success & (arr["team_arrived"] > 0.5)).mean()),
         "handler_collisions": float(arr["handler_collisions"].mean()),
         "near_misses": float(arr["near_misses"].mean()),
         "handler_min_clearance": float(arr["handler_min_clearance"].mean()),

@@ -215,22 +215,29 @@ class _AddedReward(Transform):
 class HandlerReward(_AddedReward):
     """Handler-aware terms added to the reward already in ``out_key`` (put it after the dog's reward
     transform): ``collision * [handler_collision] + clearance * max(0, margin - handler_clearance)
-    + tension * harness_tension + near_miss * [near_miss]`` (issue 16). Off unless given weights: every default
-    is 0.
+    + tension * harness_tension + near_miss * [near_miss] + arrival * [reached_goal] * [handler_at_goal]``
+    (issue 16). Off unless given weights: every default is 0.
 
     Why these: team success needs zero handler collisions, which the dog's own reward never sees; the clearance
     term pays for room around the handler before it touches anything (a shaping signal the sparse collision
     lacks, per metre short of ``margin``); the tension term, per metre of harness stretch, for leaving the
     handler behind; the near-miss term, per macro a pedestrian passes within the near-miss distance of the
     handler, prices pedestrians alone (the clearance term prices walls as well, and most of the handler's
-    collisions on ``dynamic`` are with pedestrians). Float64 maths, cast to the reward's dtype.
+    collisions on ``dynamic`` are with pedestrians); the arrival term, on the macro the dog reaches the goal with
+    its handler within reach of it (``handler_at_goal``), pays for the team arriving, which team success needs
+    and the dog's goal reward does not see: a dog that reaches the goal with its handler strung out behind it
+    scores success but not team success. Float64 maths, cast to the reward's dtype.
     """
 
     def __init__(self, collision: float = 0.0, clearance: float = 0.0, margin: float = 0.3, tension: float = 0.0,
-                 near_miss: float = 0.0, *, collision_key: NestedKey = "handler_collision",
+                 near_miss: float = 0.0, arrival: float = 0.0, *, collision_key: NestedKey = "handler_collision",
                  clearance_key: NestedKey = "handler_clearance", tension_key: NestedKey = "harness_tension",
-                 near_miss_key: NestedKey = "near_miss", out_key: NestedKey = "reward"):
-        super().__init__(in_keys=[collision_key, clearance_key, tension_key, near_miss_key], out_keys=[out_key])
+                 near_miss_key: NestedKey = "near_miss", goal_key: NestedKey = "reached_goal",
+                 at_goal_key: NestedKey = "handler_at_goal", out_key: NestedKey = "reward"):
+        self.arrival = check_finite("arrival", arrival)
+        arrival_keys = [goal_key, at_goal_key] if self.arrival else []  # read only when the term is on
+        super().__init__(in_keys=[collision_key, clearance_key, tension_key, near_miss_key, *arrival_keys],
+                         out_keys=[out_key])
         self.collision = check_finite("collision", collision)
         self.clearance = check_finite("clearance", clearance)
         self.margin = check_distance("margin", margin)
@@ -239,15 +246,19 @@ class HandlerReward(_AddedReward):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         where = "next tensordict (the step's handler keys: is the handler on?)"
-        collision, clearance, tension, near_miss = (require(next_tensordict, key, self, where).to(torch.float64)
-                                                    for key in self.in_keys)
+        values = [require(next_tensordict, key, self, where).to(torch.float64) for key in self.in_keys]
+        collision, clearance, tension, near_miss = values[:4]
         extra = (self.collision * collision + self.clearance * torch.clamp(self.margin - clearance, min=0.0)
                  + self.tension * tension + self.near_miss * near_miss)
+        if self.arrival:
+            reached, at_goal = values[4:]
+            extra = extra + self.arrival * reached.reshape(extra.shape) * at_goal.reshape(extra.shape)
         return self._add(next_tensordict, extra)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(collision={self.collision}, clearance={self.clearance}, "
-                f"margin={self.margin}, tension={self.tension}, near_miss={self.near_miss})")
+                f"margin={self.margin}, tension={self.tension}, near_miss={self.near_miss}, "
+                f"arrival={self.arrival})")
 
 
 class ClearanceReward(_AddedReward):

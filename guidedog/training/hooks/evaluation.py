@@ -55,9 +55,14 @@ class EvaluationHook(Hook):
     def _append(self, result: dict) -> None:
         if self.path is None:
             return
-        new = not self.path.exists()
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        # a resumed run keeps the file's columns (a measure added since is left out, one removed left blank)
+        fields = list(result)
+        if not new:
+            with self.path.open(newline="") as f:
+                fields = next(csv.reader(f), fields)
         with self.path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(result))
+            writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerow(result)
