@@ -12,6 +12,7 @@ from guidedog.algorithms.registry import _REGISTRY
 from guidedog.config import ConfigError, apply_overrides, help_text, parse_cli
 from guidedog.training import Hook, train, train_from_cli
 from guidedog.training.checkpoint import CheckpointError, load_checkpoint
+from guidedog.training.hooks.evaluation import EvaluationHook
 from guidedog.training.run_folder import RunFolder, RunFolderError
 
 TINY = ["num_envs=4", "time_limit=25", "eval_episodes=2", "progress=false", "media=false"]
@@ -387,3 +388,17 @@ def test_update_threads_hold_for_the_gradient_steps_only(update_threads, expecte
           update_threads=update_threads, hooks=[spy])
     assert spy.collecting == {1} and spy.updating == expected
     assert torch.get_num_threads() == before  # restored after the run
+
+
+def test_a_resumed_evaluations_csv_keeps_its_columns(tmp_path):
+    """A run saved before a measure was added resumes under code that reports it: the new row is written under
+    the file's own header (the new measure left out, a dropped one blank), so every column stays aligned."""
+    path = tmp_path / "evaluations.csv"
+    path.write_text("success_rate,return,frames\n1.0,20.0,100\n")
+    hook = EvaluationHook(None, None, episodes=1, every=0, route_length=1.0, path=path)
+    hook._append({"success_rate": 0.5, "handler_arrival_rate": 0.25, "frames": 200})
+    assert rows(path) == [{"success_rate": "1.0", "return": "20.0", "frames": "100"},
+                          {"success_rate": "0.5", "return": "", "frames": "200"}]
+    fresh = tmp_path / "fresh.csv"
+    EvaluationHook(None, None, 1, 0, 1.0, fresh)._append({"success_rate": 0.5, "handler_arrival_rate": 0.25})
+    assert rows(fresh) == [{"success_rate": "0.5", "handler_arrival_rate": "0.25"}]
