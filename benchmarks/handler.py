@@ -6,11 +6,13 @@ and the baseline: a policy trained without a handler, evaluated with one.
         [--finetune-set key=value ...]
 
 Each seed trains in two stages (recipes/ppo_handler.py says why): ``<recipe>_s<seed>_warmup``, the recipe with the
-handler's reward terms at 0 and no ``end_on`` for ``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the
-recipe (its handler-aware reward) from the warm-up's final weights (``init_from``), ``--finetune-set`` on top;
-``--warmup-frames 0``: one stage. Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint
-is resumed, one without is started again; evaluations already written are read back
-(``<run>/eval/handler_benchmark.json``, and ``<out>/baseline.json``). Each run's final policy (``last.pt``) plays
+handler's reward terms at 0, no ``end_on``, no averaging and ppo_dynamic's learner (``WARMUP_LEARNER``) for
+``--warmup-frames`` macro-steps, then ``<recipe>_s<seed>``, the recipe (its handler-aware reward, its learner)
+from the warm-up's final weights (``init_from``), ``--finetune-set`` on top; ``--warmup-frames 0``: one stage.
+``--only SEED ...`` trains and scores just those seeds (workers side by side); a call without it reads them back.
+Resumable: a run that finished (``summary.json``) is kept, one with a checkpoint is resumed, one without is
+started again; evaluations already written are read back (``<run>/eval/handler_benchmark.json``, and
+``<out>/baseline.json``). Each run's final policy (``last.pt``) plays
 ``--episodes`` greedy episodes of its own maze (built-in ``dynamic``) from the fixed start with the handler
 (``guidedog eval``'s function). The baseline rows evaluate each ``--baseline`` run (default ``runs/ppo_dynamic_s0``,
 trained by ``recipes/ppo_dynamic.py`` without a handler) the same way, with the handler
@@ -39,6 +41,10 @@ from guidedog.training.evaluation import evaluate_run  # noqa: E402
 METRICS = ("success_rate", "collision_free_success_rate", "team_success_rate", "handler_arrival_rate",
            "handler_collisions", "near_misses",
            "handler_min_clearance", "handler_smoothness", "peak_tension")
+
+# the warm-up's learner, ppo_dynamic's (before --set): it learns the maze with the handler in tow in 600k frames;
+# the fine-tune's is the recipe's own (recipes/ppo_handler.py: a bigger one, for longer)
+WARMUP_LEARNER = ("num_envs=64", "frames_per_batch=2048", "epochs=4", "minibatch_size=256")
 
 
 def cached(path: Path, key: str, compute) -> dict:
@@ -102,7 +108,8 @@ def main(argv=None) -> int:
             warmup = out / f"{name}_s{seed}_warmup"
             # the warm-up's own final weights start the fine-tune: no averaging there
             off = [f"{key}=0" for key in HANDLER_REWARD_KEYS] + ["end_on=[]", "average_from=0"]
-            train_recipe(args.recipe, warmup, seed, [*args.set, *off, f"total_frames={args.warmup_frames}"])
+            train_recipe(args.recipe, warmup, seed,
+                         [*WARMUP_LEARNER, *args.set, *off, f"total_frames={args.warmup_frames}"])
             start = [f"init_from={warmup}"]
         train_recipe(args.recipe, run_dir, seed, [*args.set, *args.finetune_set, *start])
         result = cached(run_dir / "eval" / "handler_benchmark.json", f"last_{args.episodes}",

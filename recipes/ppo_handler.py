@@ -2,7 +2,8 @@
 that minds the handler, composed from the library's parts as recipes/ppo_dynamic.py is.
 
     python recipes/ppo_handler.py [key=value ...]                 # --help lists every key; handler_side=right too
-    python recipes/ppo_handler.py handler_collision_reward=0 handler_clearance_reward=0 end_on=[] run_dir=runs/warmup
+    python recipes/ppo_handler.py handler_collision_reward=0 handler_clearance_reward=0 end_on=[] average_from=0 \
+        total_frames=600000 num_envs=64 frames_per_batch=2048 epochs=4 minibatch_size=256 run_dir=runs/warmup
     python recipes/ppo_handler.py init_from=runs/warmup           # then the handler-aware reward, from its weights
     guidedog eval runs/ppo_dynamic_s0_handler episodes=100        # team success of the final policy
     python benchmarks/handler.py                                  # both stages for 3 seeds: the table
@@ -12,9 +13,12 @@ velocity, harness tension and "handler collided" bit besides the thesis's keys),
 (:class:`~guidedog.envs.transforms.HandlerReward`): -0.5 for each macro the handler touches a wall or a pedestrian,
 and clearance shaping, -1 per metre the handler's clearance falls short of 0.15 m, paid before it touches
 anything; training episodes end at the handler's first collision (``end_on``); the arcs (``arcs=true``: the dog
-turns while it walks, so its handler follows a curve instead of being swung round an on-the-spot turn); 600k
-macro-steps on the fast body (64 sub-envs), every evaluation on the quadruped. Everything else is ppo_dynamic's
-(progress shaping, the free-cell start curriculum).
+turns while it walks, so its handler follows a curve instead of being swung round an on-the-spot turn); the
+handler's clearance observed; a bigger learner than ppo_dynamic's for 2.4M macro-steps on the fast body (128
+sub-envs, 8192-frame batches, 8 epochs of 1024-frame minibatches), its final policy the mean of the weights of
+the second half (``average_from``), every evaluation on the quadruped. Everything else is ppo_dynamic's (progress
+shaping, the free-cell start curriculum). The warm-up (the second command above) is ppo_dynamic's learner for
+600k frames with the handler in tow: it learns the maze, the fine-tune learns to mind the handler.
 
 Why two stages: from scratch, the handler's penalties stop the dog before it learns to walk. A random dog jams
 its handler against walls ~150 macros an episode, and standing still is the only safe thing (measured on the
@@ -48,10 +52,13 @@ DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collisi
                 handler_clearance_reward=-1.0, handler_clearance_margin=0.15,
                 lr_end=0.0,  # measured so (docs/handler.md); ppo's default now ends at 1e-4
                 arcs=True,  # the dog steers while it walks: team success 0% -> 52% on the quadruped (docs/handler.md)
-                body="fast", num_envs=64, total_frames=600_000, end_on=("handler_collision",),
+                body="fast", end_on=("handler_collision",),
                 # the handler's clearance observed beside its position: team success 73% -> 82% over 3 seeds
                 observation_keys=(*DEFAULT_OBSERVATION_KEYS, "handler_clearance"),
-                average_from=300_000)  # last.pt: the mean of the weights of the run's second half (docs/handler.md)
+                # the bigger learner for 4x the frames, last.pt the mean of the second half's weights: team success
+                # 82% -> SEE_DOCS over 3 seeds (docs/handler.md); evaluations (on the quadruped) every 200k frames
+                num_envs=128, frames_per_batch=8192, epochs=8, minibatch_size=1024, total_frames=2_400_000,
+                average_from=1_200_000, eval_every=200_000)
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):

@@ -60,26 +60,31 @@ def resolve_config(algorithm: Algorithm, base, overrides: dict):
     if overrides.get("algorithm", algorithm.name) != algorithm.name:
         raise ConfigError(f"config key 'algorithm': this run trains {algorithm.name!r}, not "
                           f"{overrides['algorithm']!r} (pick the algorithm by its recipe or `guidedog train ALGO`)")
-    cfg = apply_overrides(base, overrides)
-    if cfg.algorithm != algorithm.name:
-        cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
-    if getattr(cfg, "collector", "local") == "ray":
-        require_ray("collector=ray")  # a one-line error naming the extra, before any run folder is made
-    if not cfg.resume:
+    if not overrides.get("resume"):
+        cfg = apply_overrides(base, overrides)
+        if cfg.algorithm != algorithm.name:
+            cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
+        if getattr(cfg, "collector", "local") == "ray":
+            require_ray("collector=ray")  # a one-line error naming the extra, before any run folder is made
         return cfg
-    path = Path(cfg.resume)
+    path = Path(str(overrides["resume"]))
     if path.is_file() and path.parent.name == "checkpoints":
         path = path.parent.parent
     saved = RunFolder(path).read_config(algorithm.config_cls) if (path / "config.json").is_file() else None
     if saved is None:
-        raise RunFolderError(f"resume={cfg.resume}: no run there (no config.json)")
+        raise RunFolderError(f"resume={overrides['resume']}: no run there (no config.json)")
+    # the overrides on the saved run, not on the recipe's defaults: a budget the defaults refuse (total_frames under
+    # their average_from) may suit the saved run
+    cfg = apply_overrides(saved, overrides)
+    if getattr(cfg, "collector", "local") == "ray":
+        require_ray("collector=ray")
     for key in overrides:
         if key in BUDGET_KEYS or key in NOT_COMPARED:
             continue
         if getattr(cfg, key) != getattr(saved, key):
             raise ConfigError(f"resume: {key}={getattr(cfg, key)!r} differs from the saved run's "
                               f"{getattr(saved, key)!r}; only {', '.join(BUDGET_KEYS)} may change on resume")
-    if cfg.run_dir and Path(cfg.run_dir).resolve() != path.resolve():
+    if overrides.get("run_dir") and Path(cfg.run_dir).resolve() != path.resolve():
         raise ConfigError(f"resume={cfg.resume} with run_dir={cfg.run_dir}: a resumed run stays in its folder")
     budget = {k: getattr(cfg, k) for k in BUDGET_KEYS if k in overrides}
     return dataclasses.replace(saved, **budget, resume=str(path), run_dir=str(path))
