@@ -59,7 +59,7 @@ def cached(path: Path, key: str, compute) -> dict:
 
 def _fmt(metric: str, value: float) -> str:
     if metric.endswith("rate"):
-        return f"{100 * value:.0f}%"
+        return f"{100 * value:.1f}%"  # one decimal: a mean of 3 seeds at 89.7% is not 90%
     return f"{value:.3f}" if metric in ("handler_min_clearance", "peak_tension") else f"{value:.2f}"
 
 

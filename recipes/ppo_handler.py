@@ -56,7 +56,7 @@ DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collisi
                 # the handler's clearance observed beside its position: team success 73% -> 82% over 3 seeds
                 observation_keys=(*DEFAULT_OBSERVATION_KEYS, "handler_clearance"),
                 # the bigger learner for 4x the frames, last.pt the mean of the second half's weights: team success
-                # 82% -> SEE_DOCS over 3 seeds (docs/handler.md); evaluations (on the quadruped) every 200k frames
+                # 85% -> 89.7% over 3 seeds (docs/handler.md); evaluations (on the quadruped) every 200k frames
                 num_envs=128, frames_per_batch=8192, epochs=8, minibatch_size=1024, total_frames=2_400_000,
                 average_from=1_200_000, eval_every=200_000)
 
