@@ -60,24 +60,23 @@ def resolve_config(algorithm: Algorithm, base, overrides: dict):
     if overrides.get("algorithm", algorithm.name) != algorithm.name:
         raise ConfigError(f"config key 'algorithm': this run trains {algorithm.name!r}, not "
                           f"{overrides['algorithm']!r} (pick the algorithm by its recipe or `guidedog train ALGO`)")
-    if not overrides.get("resume"):
-        cfg = apply_overrides(base, overrides)
-        if cfg.algorithm != algorithm.name:
-            cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
-        if getattr(cfg, "collector", "local") == "ray":
-            require_ray("collector=ray")  # a one-line error naming the extra, before any run folder is made
-        return cfg
-    path = Path(str(overrides["resume"]))
-    if path.is_file() and path.parent.name == "checkpoints":
-        path = path.parent.parent
-    saved = RunFolder(path).read_config(algorithm.config_cls) if (path / "config.json").is_file() else None
-    if saved is None:
-        raise RunFolderError(f"resume={overrides['resume']}: no run there (no config.json)")
-    # the overrides on the saved run, not on the recipe's defaults: a budget the defaults refuse (total_frames under
-    # their average_from) may suit the saved run
-    cfg = apply_overrides(saved, overrides)
+    saved = None
+    if overrides.get("resume"):
+        path = Path(str(overrides["resume"]))
+        if path.is_file() and path.parent.name == "checkpoints":
+            path = path.parent.parent
+        saved = RunFolder(path).read_config(algorithm.config_cls) if (path / "config.json").is_file() else None
+        if saved is None:
+            raise RunFolderError(f"resume={overrides['resume']}: no run there (no config.json)")
+    # a resume's overrides go on the saved run, not on the recipe's defaults: a budget the defaults refuse
+    # (total_frames under their average_from) may suit the saved run
+    cfg = apply_overrides(base if saved is None else saved, overrides)
+    if cfg.algorithm != algorithm.name:
+        cfg = dataclasses.replace(cfg, algorithm=algorithm.name)
     if getattr(cfg, "collector", "local") == "ray":
-        require_ray("collector=ray")
+        require_ray("collector=ray")  # a one-line error naming the extra, before any run folder is made
+    if saved is None:
+        return cfg
     for key in overrides:
         if key in BUDGET_KEYS or key in NOT_COMPARED:
             continue
