@@ -1,0 +1,38 @@
+"""PPO that walks mazes it never saw without a map (issue 15's `map_free` row): no position, no route hint, only
+LiDAR, the egocentric goal vector and its own motion, and an LSTM to remember what it passed.
+
+    python recipes/ppo_map_free.py [key=value ...]                # --help lists every key
+    guidedog eval runs/ppo_mazes1000_s0_fast layout=heldout_dynamic episodes=100 body=quadruped
+
+recipes/ppo_generalise.py's world and learner (1000 training mazes, random goals, three pedestrian loops, the arcs,
+a 256 x 256 trunk, 8 epochs of 1024-frame minibatches, 3M fast-body frames, episodes ending at a collision over
+the last million), with three changes:
+- ``observation_mode=map_free``: the route hint dropped.
+- ``recurrent=lstm``: TorchRL's LSTMModule after the trunk, its state carried through the collector and reset at
+  every episode start (:mod:`guidedog.modules.recurrent`).
+- a start-goal curriculum: a training episode starts on a random cell of the A* route to its goal with a probability
+  annealed from 1 to 0 over the first 2M frames, so the first goals are a corridor or two away. Without it the
+  same LSTM reached its goal in 13-23% of training episodes over 3M frames and 0% at every evaluation; with it,
+  73-83% by 1.5M frames (docs/generalisation.md).
+Held-out, seed 0, quadruped (100 `heldout_dynamic` mazes): 72% success, 36% collision-free (the target is 80% /
+60%; docs/generalisation.md has the three seeds). About 22 minutes a run on 2 cores.
+"""
+
+import runpy
+import sys
+from pathlib import Path
+
+from guidedog.algorithms.ppo import PPOConfig
+from guidedog.errors import one_line_errors
+from guidedog.training import config_from_cli, train
+
+DEFAULTS = dict(
+    runpy.run_path(str(Path(__file__).with_name("ppo_generalise.py")))["DEFAULTS"],  # its world and learner
+    observation_mode="map_free", recurrent="lstm",
+    curriculum_cells="route", curriculum_start=1.0, curriculum_end=0.0, curriculum_frames=2_000_000,
+)
+
+if __name__ == "__main__":
+    cfg = config_from_cli(PPOConfig(**DEFAULTS), sys.argv[1:])  # resume= reads the saved config
+    with one_line_errors():
+        train("ppo", cfg)
