@@ -14,8 +14,8 @@ the last million), with three changes:
   annealed from 1 to 0 over the first 2M frames, so the first goals are a corridor or two away. Without it the
   same LSTM reached its goal in 13-23% of training episodes over 3M frames and 0% at every evaluation; with it,
   73-83% by 1.5M frames (docs/generalisation.md).
-Held-out, seed 0, quadruped (100 `heldout_dynamic` mazes): 72% success, 36% collision-free (the target is 80% /
-60%; docs/generalisation.md has the three seeds). About 22 minutes a run on 2 cores.
+Held-out, quadruped (100 `heldout_dynamic` mazes), seeds 0-2: 72 / 60 / 69% success, 36 / 35 / 35% collision-free
+(the target is 80% / 60%: missed; every failure a timeout; docs/generalisation.md). 21-25 minutes a run on 2 cores.
 """
 
 import runpy
