@@ -97,12 +97,14 @@ def test_train_mazes_gives_each_sub_env_a_generated_training_maze():
     assert len({e.maze.name for e in env.sim.episode_layouts}) > 1
 
 
-@pytest.mark.parametrize("recipe, tiny_learner", [
-    ("ppo_generalise", ["minibatch_size=64"]),
-    ("ppo_map_free", ["minibatch_size=64"]),
-    ("dqn_generalise", ["learning_starts=64", "batch_size=32", "updates_per_batch=2", "replay_size=1000"]),
+@pytest.mark.parametrize("recipe, tiny_learner, mode, recurrent", [
+    ("ppo_generalise", ["minibatch_size=64"], "route_hint", ""),
+    ("ppo_map_free", ["minibatch_size=64"], "map_free", "lstm"),
+    ("dqn_generalise", ["learning_starts=64", "batch_size=32", "updates_per_batch=2", "replay_size=1000"],
+     "route_hint", ""),
 ])
-def test_the_generalisation_recipes_train_and_resume_at_tiny_size(tmp_path, monkeypatch, recipe, tiny_learner):
+def test_the_generalisation_recipes_train_and_resume_at_tiny_size(tmp_path, monkeypatch, recipe, tiny_learner, mode,
+                                                                  recurrent):
     import json
     import runpy
     import sys
@@ -116,9 +118,8 @@ def test_the_generalisation_recipes_train_and_resume_at_tiny_size(tmp_path, monk
     monkeypatch.setattr(sys, "argv", [f"{recipe}.py", f"resume={run_dir}", "total_frames=512"])
     runpy.run_path(path, run_name="__main__")
     cfg = json.loads((run_dir / "config.json").read_text())
-    mode = "map_free" if recipe == "ppo_map_free" else "route_hint"
     assert cfg["body"] == "fast" and cfg["observation_mode"] == mode and cfg["train_mazes"] == 3
-    assert cfg.get("recurrent", "") == ("lstm" if recipe == "ppo_map_free" else "")
+    assert cfg.get("recurrent", "") == recurrent  # DQN's config has no such key
     assert cfg["algorithm"] == recipe.split("_")[0] and cfg["arcs"] is True
     assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 512
 
