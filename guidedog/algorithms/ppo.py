@@ -13,6 +13,8 @@ from guidedog.algorithms.common import NavigationConfig, env_transforms, linear
 from guidedog.algorithms.parts import OnPolicyParts
 from guidedog.algorithms.registry import Algorithm, register
 from guidedog.config import ConfigError, option, redefault
+from guidedog.envs.flat import resolve_scales
+from guidedog.envs.transforms import FlatObservation
 from guidedog.modules import (
     RECURRENT_KEYS,
     make_actor_critic,
@@ -20,6 +22,8 @@ from guidedog.modules import (
     recurrent_transforms,
     trunk_and_heads,
 )
+
+CRITIC_KEY = "critic_observation"  # the critic's privileged vector (config key critic_keys)
 
 
 @dataclass
@@ -66,34 +70,50 @@ class PPOConfig(NavigationConfig):
                                 "sub-env sequences, minibatch_size // T of them each (T: a batch's steps per sub-env)",
                             choices=("", "lstm"))
     recurrent_hidden: int = option(128, "recurrent=lstm: the LSTM's hidden size", minimum=1)
+    critic_keys: tuple[str, ...] = option((), "env keys only the critic reads (an asymmetric actor-critic: "
+                                              "privileged state for the value function, never the policy), packed "
+                                              "and scaled as observation_keys are, e.g. [geodesic_distance,"
+                                              "route_hint] for a map_free dog; empty: the critic reads what the "
+                                              "actor does")
 
     def __post_init__(self):
         super().__post_init__()
+        self.critic_keys = tuple(self.critic_keys)
+        if self.critic_keys:
+            try:
+                resolve_scales(self.critic_keys)  # every key needs a scale (guidedog.envs.flat)
+            except ValueError as e:
+                raise ConfigError(f"config key 'critic_keys': {e}") from None
         if self.recurrent and self.collector == "ray":
             raise ConfigError("config key 'recurrent': recurrent=lstm with collector=ray is not supported (use "
                               "collector=local, with num_workers for more processes)")
 
 
 def transforms(cfg: PPOConfig, layout) -> list:
-    """The shared env transforms; with ``recurrent``, InitTracker and the LSTM state's primer after them, on
-    every env of the run (training, evaluations, media, ``guidedog eval``), so the greedy policy too carries its
-    state and starts each episode from zeros."""
+    """The shared env transforms; with ``critic_keys``, their flat vector as ``"critic_observation"``; with
+    ``recurrent``, InitTracker and the LSTM state's primer after them, on every env of the run (training,
+    evaluations, media, ``guidedog eval``), so the greedy policy too carries its state and starts each episode
+    from zeros."""
     out = env_transforms(cfg, layout)
+    if cfg.critic_keys:  # the critic's privileged vector, beside the observation (the policy never reads it)
+        out.insert(1, FlatObservation(cfg.critic_keys, out_key=CRITIC_KEY))
     if cfg.recurrent:
         out += recurrent_transforms(cfg.recurrent_hidden)
     return out
 
 
 def _model(cfg: PPOConfig, env):
+    critic_key = CRITIC_KEY if cfg.critic_keys else None
     if not cfg.recurrent:
         return make_actor_critic(env, shared=tuple(cfg.shared), actor_hidden=tuple(cfg.actor_hidden),
-                                 critic_hidden=tuple(cfg.critic_hidden))
+                                 critic_hidden=tuple(cfg.critic_hidden), critic_key=critic_key)
     missing = [k for k in (*RECURRENT_KEYS, "is_init") if k not in env.observation_spec.keys()]
     if missing:
         raise ValueError(f"recurrent={cfg.recurrent}: the env lacks {', '.join(missing)}; build it with ppo's "
                          "transforms() (InitTracker and the recurrent state's primer)")
     return make_recurrent_actor_critic(env, shared=tuple(cfg.shared), hidden_size=cfg.recurrent_hidden,
-                                       actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden))
+                                       actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
+                                       critic_key=critic_key)
 
 
 def build(cfg: PPOConfig, env) -> OnPolicyParts:

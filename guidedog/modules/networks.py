@@ -22,8 +22,8 @@ from torchrl.modules import MLP, ActorValueOperator, ProbabilisticActor, ValueOp
 
 from guidedog.envs.gait import BASIC_MACROS
 
-__all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "count_parameters", "make_actor_critic",
-           "make_q_network"]
+__all__ = ["AC_ACTOR_HIDDEN", "AC_CRITIC_HIDDEN", "AC_SHARED", "DQN_HIDDEN", "count_parameters", "critic_input",
+           "make_actor_critic", "make_q_network"]
 
 DQN_HIDDEN = (256, 512, 256)
 AC_SHARED = (256,)
@@ -80,6 +80,7 @@ def make_actor_critic(
     in_key: NestedKey = "observation",
     hidden_key: NestedKey = "hidden",
     activation: type[nn.Module] = nn.Tanh,
+    critic_key: NestedKey | None = None,
 ) -> ActorValueOperator:
     """The thesis's PPO network: a shared trunk, a categorical actor head and a state-value critic head.
 
@@ -89,11 +90,25 @@ def make_actor_critic(
     ``get_value_operator()`` the critic writing ``"state_value"`` ``(*batch, 1)``. Give both to
     ``ClipPPOLoss(actor, critic)``; it reads the log-prob key from the actor. Tanh activations (CleanRL's PPO, which
     the thesis follows). Defaults: 278,789 parameters on the 50-dim observation (274,437 at 33 inputs, the thesis).
+    ``critic_key``: the critic head also reads that key (:func:`with_heads`; the asymmetric actor-critic).
     """
     obs_size, num_actions = _sizes(observation_size, in_key, num_actions)
     trunk, trunk_size = shared_trunk(obs_size, shared, activation)
     common = TensorDictModule(trunk, in_keys=[in_key], out_keys=[hidden_key])
-    return with_heads(common, trunk_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation)
+    return with_heads(common, trunk_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation,
+                      critic_input(observation_size, critic_key))
+
+
+def critic_input(source, critic_key: NestedKey | None) -> tuple[NestedKey, int] | None:
+    """``(critic_key, its size)`` read from an env's observation spec (``source``), or ``None`` without a key; an
+    int ``source`` (no spec to read) cannot size it."""
+    if critic_key is None:
+        return None
+    if isinstance(source, int):
+        raise TypeError(f"critic_key={critic_key!r} needs an env (its observation spec sizes the key), not an int")
+    if critic_key not in source.observation_spec.keys(True):
+        raise KeyError(f"the critic's key {critic_key!r} is not in the env's observation spec")
+    return critic_key, int(source.observation_spec[critic_key].shape[-1])
 
 
 def trunk_and_heads(model: ActorValueOperator) -> tuple[TensorDictModule, TensorDictModule, TensorDictModule]:
@@ -113,9 +128,15 @@ def shared_trunk(obs_size: int, shared: Sequence[int], activation: type[nn.Modul
 
 
 def with_heads(common, size: int, num_actions: int, actor_hidden: Sequence[int], critic_hidden: Sequence[int],
-               hidden_key: NestedKey, activation: type[nn.Module]) -> ActorValueOperator:
+               hidden_key: NestedKey, activation: type[nn.Module],
+               critic_extra: tuple[NestedKey, int] | None = None) -> ActorValueOperator:
     """``common`` (writing ``hidden_key``, ``size`` wide) with a Categorical actor head and a state-value critic
-    head on it (the actor's parameters made first, then the critic's)."""
+    head on it (the actor's parameters made first, then the critic's).
+
+    ``critic_extra`` ``(key, width)``: the critic head reads that key beside ``hidden_key`` (concatenated), the
+    actor never does. Why: an asymmetric actor-critic (Pinto et al. 2018) gives the value function privileged
+    state a policy must not see (the geodesic distance to the goal for a ``map_free`` dog); only the critic's
+    training uses it, so the deployed policy stays map-free while its advantages are less noisy."""
     actor_mlp = MLP(in_features=size, out_features=num_actions, num_cells=list(actor_hidden),
                     activation_class=activation)
     actor = ProbabilisticActor(
@@ -126,8 +147,9 @@ def with_heads(common, size: int, num_actions: int, actor_hidden: Sequence[int],
         distribution_class=torch.distributions.Categorical,
         return_log_prob=True,
     )
-    critic = ValueOperator(
-        MLP(in_features=size, out_features=1, num_cells=list(critic_hidden), activation_class=activation),
-        in_keys=[hidden_key],
+    extra_key, extra_size = critic_extra if critic_extra is not None else (None, 0)
+    critic = ValueOperator(  # TorchRL's MLP concatenates several inputs along the last axis
+        MLP(in_features=size + extra_size, out_features=1, num_cells=list(critic_hidden), activation_class=activation),
+        in_keys=[hidden_key] if extra_key is None else [hidden_key, extra_key],
     )
     return ActorValueOperator(common, actor, critic)

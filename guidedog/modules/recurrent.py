@@ -22,7 +22,15 @@ from torchrl.data import Unbounded
 from torchrl.envs import InitTracker, TensorDictPrimer
 from torchrl.modules import ActorValueOperator, LSTMModule
 
-from guidedog.modules.networks import AC_ACTOR_HIDDEN, AC_CRITIC_HIDDEN, AC_SHARED, _sizes, shared_trunk, with_heads
+from guidedog.modules.networks import (
+    AC_ACTOR_HIDDEN,
+    AC_CRITIC_HIDDEN,
+    AC_SHARED,
+    _sizes,
+    critic_input,
+    shared_trunk,
+    with_heads,
+)
 
 __all__ = ["LSTM_HIDDEN", "RECURRENT_KEYS", "lstm_of", "make_recurrent_actor_critic", "recurrent_transforms"]
 
@@ -59,13 +67,15 @@ def make_recurrent_actor_critic(
     hidden_key: NestedKey = "hidden",
     activation: type[nn.Module] = nn.Tanh,
     keys: Sequence[str] = RECURRENT_KEYS,
+    critic_key: NestedKey | None = None,
 ) -> ActorValueOperator:
     """:func:`~guidedog.modules.networks.make_actor_critic` with an LSTM of ``hidden_size`` after the shared trunk:
     ``observation -> MLP(shared) -> LSTM -> hidden``, then the actor head (``"logits"``, an int64 ``"action"``,
     ``"action_log_prob"``) and the critic head (``"state_value"``), both reading the LSTM's output, so the state
     is shared and one primer serves both. The common part reads ``keys`` and ``"is_init"`` and writes
     ``("next", key)``; the env needs :func:`recurrent_transforms` of the same ``hidden_size``. An empty ``shared``
-    feeds the observation to the LSTM directly."""
+    feeds the observation to the LSTM directly. ``critic_key``: the critic head also reads that key (privileged
+    state beside the LSTM's output; :func:`~guidedog.modules.networks.with_heads`)."""
     obs_size, num_actions = _sizes(observation_size, in_key, num_actions)
     trunk, trunk_size = shared_trunk(obs_size, shared, activation)
     h, c = keys
@@ -73,4 +83,5 @@ def make_recurrent_actor_critic(
                       out_keys=[hidden_key, ("next", h), ("next", c)])
     common = TensorDictSequential(TensorDictModule(trunk, in_keys=[in_key], out_keys=["embedding"]), lstm)
 
-    return with_heads(common, hidden_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation)
+    return with_heads(common, hidden_size, num_actions, actor_hidden, critic_hidden, hidden_key, activation,
+                      critic_input(observation_size, critic_key))
