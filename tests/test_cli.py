@@ -74,6 +74,21 @@ def test_eval_of_a_run_on_a_layout_it_never_saw(q_run, capsys):
         main(["eval", str(q_run), "checkpoint=first"])
 
 
+def test_an_evaluation_with_another_episode_count_keeps_the_one_written_before(q_run):
+    from guidedog.training.evaluation import written_evaluation
+
+    folder = q_run / "eval"
+    main(["eval", str(q_run), "layout=dynamic", "episodes=3", "seed=6"])
+    main(["eval", str(q_run), "layout=dynamic", "episodes=2", "seed=6"])  # not over the 3 episodes: beside them
+    assert json.loads((folder / "dynamic_last_s6.json").read_text())["episodes"] == 2
+    assert json.loads((folder / "dynamic_last_s6_e3.json").read_text())["episodes"] == 3
+    assert written_evaluation(q_run, "dynamic", "last", "quadruped", 3)["episodes"] == 3
+    assert written_evaluation(q_run, "dynamic", "last", "quadruped", 2)["episodes"] == 2
+    main(["eval", str(q_run), "layout=dynamic", "episodes=2", "seed=6"])  # the same measurement again: replaced
+    assert sorted(p.name for p in folder.glob("dynamic_last_s6*.json")) == ["dynamic_last_s6.json",
+                                                                           "dynamic_last_s6_e3.json"]
+
+
 def test_snapshots_keep_each_evaluated_policy_for_a_learning_curve_measured_later(tmp_path, capsys):
     run = tmp_path / "snap"
     train("ppo", total_frames=192, run_dir=str(run), snapshots=True, eval_every=64, body="fast", eval_body="fast",

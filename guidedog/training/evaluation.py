@@ -189,10 +189,8 @@ def evaluate_run(run_dir: str | Path, checkpoint: str = "last", episodes: int = 
               "layout": run.layout.name, "body": run.cfg.body, "handler": getattr(run.cfg, "handler", False),
               "shield": getattr(run.cfg, "handler_shield", False), "checkpoint": checkpoint,
               "frames": run.state["counters"]["frames"], "seed": run.seed, **result}
-    out = evaluation_json(run_dir, run.cfg, run.layout.name, checkpoint, run.seed)
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
-    result["json"] = str(out)
+    result["json"] = str(write_evaluation(evaluation_json(run_dir, run.cfg, run.layout.name, checkpoint, run.seed),
+                                          result))
     return result
 
 
@@ -226,11 +224,25 @@ def evaluate_set(run_dir: str | Path, name: str, checkpoint: str = "last", mazes
               "body": cfg.body, "handler": getattr(cfg, "handler", False),
               "shield": getattr(cfg, "handler_shield", False), "checkpoint": checkpoint, "frames": frames,
               "seed": first_seed, **summarise(results, float("nan")), "mazes": rows}
-    out = evaluation_json(run_dir, cfg, name, checkpoint, first_seed)
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
-    result["json"] = str(out)
+    result["json"] = str(write_evaluation(evaluation_json(run_dir, cfg, name, checkpoint, first_seed), result))
     return result
+
+
+def write_evaluation(out: Path, result: dict) -> Path:
+    """Write ``result`` to ``out`` and return ``out``. An evaluation already there with another episode count is
+    kept, renamed ``<stem>_e<its episodes>.json``, not overwritten: 300 episodes of a policy must not erase its
+    100 (``written_evaluation`` still finds it: the name matches the same pattern). The same count is the same
+    measurement, rerun: the newer replaces the older, under either name."""
+    out.parent.mkdir(exist_ok=True)
+    if out.is_file():
+        try:
+            earlier = json.loads(out.read_text()).get("episodes")
+        except (ValueError, AttributeError):
+            earlier = None  # unreadable: keep it under a name of its own all the same
+        if earlier != result.get("episodes"):
+            out.replace(out.with_name(f"{out.stem}_e{earlier if isinstance(earlier, int) else 'unknown'}.json"))
+    out.write_text(json.dumps(to_jsonable(result), indent=2) + "\n")
+    return out
 
 
 def written_evaluation(run_dir: str | Path, layout: str, checkpoint: str, body: str, episodes: int) -> dict | None:
