@@ -2,7 +2,7 @@
 LiDAR, the egocentric goal vector and its own motion, and an LSTM to remember what it passed.
 
     python recipes/ppo_map_free.py [key=value ...]                # --help lists every key
-    guidedog eval runs/ppo_mazes1000_s0_fast layout=heldout_dynamic episodes=100 body=quadruped
+    guidedog eval runs/ppo_mazes1000_s0_fast_map_free layout=heldout_dynamic episodes=100 body=quadruped
 
 recipes/ppo_generalise.py's world and learner (1000 training mazes, random goals, three pedestrian loops, the arcs,
 a 256 x 256 trunk, 8 epochs of 1024-frame minibatches, 3M fast-body frames, episodes ending at a collision over

@@ -155,3 +155,13 @@ def test_frame_stack_gives_the_network_the_last_n_observations_restarted_at_each
     assert ppo.build(cfg, env).greedy(env.reset())["action"].shape == (3,)
     with pytest.raises(ConfigError, match="config key 'frame_stack'"):
         get_algorithm("q").default_config(frame_stack=2)
+
+
+def test_the_map_free_and_route_hint_recipes_default_to_different_run_folders():
+    from guidedog.training.run import default_run_dir
+
+    ppo = get_algorithm("ppo")
+    hint = ppo.default_config(train_mazes=1000, body="fast", observation_mode="route_hint")
+    free = ppo.default_config(train_mazes=1000, body="fast", observation_mode="map_free", recurrent="lstm")
+    assert default_run_dir(hint).name == "ppo_mazes1000_s0_fast"  # as every route-hint run before
+    assert default_run_dir(free).name == "ppo_mazes1000_s0_fast_map_free"

@@ -47,11 +47,14 @@ NOT_COMPARED = ("resume", "run_dir")  # where the run lives, not what it compute
 
 def default_run_dir(cfg) -> Path:
     """``runs/<algorithm>_<layout>_s<seed>``; trained on generated mazes ``runs/<algorithm>_mazes<N>_s<seed>``, and
-    ``_fast`` after the seed for the fast body, ``_handler`` with the handler."""
+    ``_fast`` after the seed for the fast body, ``_handler`` with the handler, ``_map_free`` for a policy that
+    reads no route and no position (``observation_mode=map_free``: recipes/ppo_map_free.py and
+    recipes/ppo_generalise.py on their defaults must not want the same folder)."""
     where = f"mazes{cfg.train_mazes}" if getattr(cfg, "train_mazes", 0) else resolve_layout(cfg.layout).name
     body = "_fast" if getattr(cfg, "body", "quadruped") == "fast" else ""
     handler = "_handler" if getattr(cfg, "handler", False) else ""
-    return Path("runs") / f"{cfg.algorithm}_{where}_s{cfg.seed}{body}{handler}"
+    mode = "_map_free" if getattr(cfg, "observation_mode", "") == "map_free" else ""
+    return Path("runs") / f"{cfg.algorithm}_{where}_s{cfg.seed}{body}{handler}{mode}"
 
 
 def resolve_config(algorithm: Algorithm, base, overrides: dict):
