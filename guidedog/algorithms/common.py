@@ -20,6 +20,7 @@ from guidedog.envs.transforms import (
     GuideDogReward,
     HandlerReward,
     ProgressReward,
+    VisitMemory,
 )
 
 _HANDLER = HandlerConfig()  # the handler's defaults, the world's own
@@ -43,6 +44,10 @@ class NavigationConfig(RunConfig):
     frame_stack: int = option(1, "the flat observations of the last N macros side by side (TorchRL's CatFrames; "
                                  "an episode's first repeated until there are N), so a feed-forward network sees "
                                  "how the pedestrians move; 1: the current one only", minimum=1, maximum=8)
+    visit_memory: int = option(0, "the side (odd, in 0.5 m cells) of an egocentric patch of the episode's visit "
+                                  "counts appended to the observation (guidedog.envs.transforms.VisitMemory: "
+                                  "where it has been, from drift-free odometry, no map); 0: off", minimum=0,
+                               maximum=15)
     reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)",
                          choices=("progress", "thesis"))
     progress_scale: float = option(1.0, "progress reward per metre of geodesic distance gained")
@@ -159,6 +164,9 @@ class NavigationConfig(RunConfig):
         if handler.on and self.handler_observation and not set(HANDLER_OBSERVATION_KEYS) & set(keys):
             keys = keys + HANDLER_OBSERVATION_KEYS  # appended: a world without the handler keeps its sizes
         self.observation_keys = keys
+        if self.visit_memory % 2 == 0 and self.visit_memory:
+            raise ConfigError(f"config key 'visit_memory': the patch side must be odd (centred on the dog), got "
+                              f"{self.visit_memory}")
         try:
             resolve_scales(self.observation_keys)  # every key needs a scale (guidedog.envs.flat)
         except ValueError as e:
@@ -191,9 +199,13 @@ def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | Non
 
 
 def observation_transforms(cfg: NavigationConfig) -> list:
-    """The network's "observation": the flat vector of ``cfg.observation_keys`` and, with ``frame_stack`` N > 1,
+    """The network's "observation": the flat vector of ``cfg.observation_keys`` (with ``visit_memory``, the
+    VisitMemory patch after them) and, with ``frame_stack`` N > 1,
     TorchRL's CatFrames over it (the last N side by side, oldest first; reset per sub-env at episode starts)."""
-    transforms = [FlatObservation(cfg.observation_keys)]
+    # with visit_memory its patch is computed first and packed after the configured keys
+    transforms = [VisitMemory(patch=cfg.visit_memory)] if cfg.visit_memory else []
+    transforms.append(FlatObservation((*cfg.observation_keys, "visit_memory") if cfg.visit_memory
+                                      else cfg.observation_keys))
     if cfg.frame_stack > 1:
         transforms.append(CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["observation"]))
     return transforms

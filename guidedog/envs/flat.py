@@ -43,7 +43,8 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
     ~0.3); gyro: rad/s; heading (cos, sin), upright and the bool collision bit are already in [-1, 1]. Keys
     outside the thesis's observation: accelerometer (m/s^2, gravity ~ 1 after scaling) and geodesic_distance
     (metres along the grid; privileged, it needs the maze's map); route_hint (a unit vector in the robot's frame,
-    from the maze's map); the handler's keys (metres, m/s, metres of stretch, bools: all of order 1).
+    from the maze's map); the handler's keys (metres, m/s, metres of stretch, bools: all of order 1); visit_memory
+    (the VisitMemory transform's counts, already in [0, 1]).
     """
     if not max_range > 0:
         raise ValueError(f"max_range must be > 0, got {max_range}")
@@ -65,6 +66,7 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
         "handler_collision": 1.0,
         "handler_clearance": 1.0,
         "near_miss": 1.0,
+        "visit_memory": 1.0,
     }
 
 

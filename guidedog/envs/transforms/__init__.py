@@ -1,5 +1,6 @@
 """TorchRL transforms for the guide-dog world, one concept per module: the flat observation (observation), the
-grid state (grid), the two reward schemes (rewards) and episode statistics (statistics).
+grid state (grid), the two reward schemes (rewards), episode statistics (statistics) and a memory of the places
+visited (memory).
 
 They read only TensorDict keys (no env internals), so they work on any env that provides the keys they name
 ("gps", "heading", "geodesic_distance", "lidar", the bool events "collision", "fell", "reached_goal",
@@ -17,9 +18,10 @@ Reward transforms overwrite "reward" by default, so put :class:`EpisodeStatistic
 """
 
 from guidedog.envs.transforms.grid import GridDiscretisation
+from guidedog.envs.transforms.memory import VisitMemory
 from guidedog.envs.transforms.observation import FlatObservation
 from guidedog.envs.transforms.rewards import ClearanceReward, GuideDogReward, HandlerReward, ProgressReward
 from guidedog.envs.transforms.statistics import EpisodeStatistics
 
 __all__ = ["ClearanceReward", "EpisodeStatistics", "FlatObservation", "GridDiscretisation", "GuideDogReward",
-           "HandlerReward", "ProgressReward"]
+           "HandlerReward", "ProgressReward", "VisitMemory"]
