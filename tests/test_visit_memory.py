@@ -1,0 +1,69 @@
+"""VisitMemory: the episode's visit counts around the dog, in its own frame, restarted per sub-env at resets."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv
+
+from guidedog.algorithms import get_algorithm
+from guidedog.config import ConfigError
+from guidedog.envs import make_env, resolve_layout
+from guidedog.envs.transforms import VisitMemory
+
+EAST, WEST = [1.0, 0.0], [-1.0, 0.0]
+
+
+def state(xy, heading):
+    return TensorDict({"gps": torch.tensor(xy, dtype=torch.float64), "heading": torch.tensor(heading)},
+                      batch_size=[len(xy)])
+
+
+def grid(td, k=3):
+    return td["visit_memory"].reshape(-1, k, k)  # row 0 ahead, column 0 left
+
+
+def test_the_cells_walked_lie_behind_and_come_ahead_when_the_dog_turns_round():
+    memory = VisitMemory(patch=3, cell=0.5, size=8, cap=4)
+    start = memory._reset(None, state([[0.1, 0.1]], [EAST]))
+    assert start["visit_counts"].sum() == 1 and grid(start)[0, 1, 1] == 0.25  # the start cell, once
+    walked = memory._step(start, state([[0.6, 0.1]], [EAST]))  # one cell east, facing east
+    assert grid(walked)[0, 2, 1] == 0.25 and grid(walked)[0, 0, 1] == 0  # the start behind, nothing ahead
+    turned = memory._step(walked, state([[0.6, 0.1]], [WEST]))  # the same cell, facing back west
+    assert grid(turned)[0, 0, 1] == 0.25  # the start cell is now ahead
+    assert grid(turned)[0, 1, 1] == 0.5  # and the cell it stands in was counted twice
+    north = memory._step(turned, state([[0.6, 0.6]], [EAST]))  # a cell north, facing east: the walk on its right
+    assert grid(north)[0, 1, 2] == 0.5 and grid(north)[0, 2, 2] == 0.25 and grid(north)[0, 1, 0] == 0
+
+
+def test_a_partial_reset_restarts_only_its_sub_env():
+    memory = VisitMemory(patch=3, cell=0.5, size=8)
+    td = memory._reset(None, state([[0.1, 0.1], [0.1, 0.1]], [EAST, EAST]))
+    td = memory._step(td, state([[0.6, 0.1], [0.6, 0.1]], [EAST, EAST]))
+    td["_reset"] = torch.tensor([[False], [True]])
+    fresh = memory._reset(td, state([[0.6, 0.1], [2.0, 2.0]], [EAST, EAST]))
+    assert fresh["visit_counts"].sum(-1).tolist() == [2, 1]
+    torch.testing.assert_close(fresh["visit_origin"], torch.tensor([[0.1, 0.1], [2.0, 2.0]]))  # its own start
+
+
+def test_off_the_grid_reads_as_unvisited_and_counts_nothing():
+    memory = VisitMemory(patch=3, cell=0.5, size=4)
+    td = memory._reset(None, state([[0.0, 0.0]], [EAST]))
+    td = memory._step(td, state([[5.0, 0.0]], [EAST]))
+    assert td["visit_counts"].sum() == 1 and td["visit_memory"].sum() == 0
+
+
+def test_the_config_key_appends_the_patch_to_the_observation_in_the_batched_world():
+    ppo = get_algorithm("ppo")
+    plain, remembering = (ppo.default_config(observation_mode="map_free", visit_memory=k) for k in (0, 5))
+    sizes = []
+    for cfg in (plain, remembering):
+        env = TransformedEnv(make_env("simple", num_envs=2, seed=0, body="fast"),
+                             Compose(*ppo.transforms(cfg, resolve_layout("simple"))))
+        td = env.rollout(3, break_when_any_done=False)
+        sizes.append(td["observation"].shape[-1])
+    assert sizes[1] == sizes[0] + 25
+    torch.testing.assert_close(td["observation"][..., -25:], td["visit_memory"])
+    # the reset and each step count once, per sub-env
+    assert td["next", "visit_counts"].sum(-1).tolist() == [[2, 3, 4], [2, 3, 4]]
+    with pytest.raises(ConfigError, match="'visit_memory'.*odd"):
+        ppo.default_config(visit_memory=4)
