@@ -67,3 +67,28 @@ def test_the_config_key_appends_the_patch_to_the_observation_in_the_batched_worl
     assert td["next", "visit_counts"].sum(-1).tolist() == [[2, 3, 4], [2, 3, 4]]
     with pytest.raises(ConfigError, match="'visit_memory'.*odd"):
         ppo.default_config(visit_memory=4)
+
+
+def test_the_novelty_bonus_pays_less_for_each_return_to_a_square():
+    from guidedog.envs.transforms import NoveltyReward
+
+    bonus = NoveltyReward(0.5)
+    td = TensorDict({"reward": torch.zeros(3, 1), "visit_count": torch.tensor([[1.0], [4.0], [0.0]])}, [3])
+    out = bonus._step(TensorDict({}, [3]), td)
+    torch.testing.assert_close(out["reward"], torch.tensor([[0.5], [0.25], [0.0]]))  # off the grid: nothing
+
+
+def test_the_config_key_adds_the_bonus_to_the_worlds_reward():
+    ppo = get_algorithm("ppo")
+    rewards = []
+    for weight in (0.0, 0.5):
+        cfg = ppo.default_config(observation_mode="map_free", novelty_reward=weight)
+        env = TransformedEnv(make_env("simple", num_envs=2, seed=0, body="fast"),
+                             Compose(*ppo.transforms(cfg, resolve_layout("simple"))))
+        torch.manual_seed(0)  # the same random macros in both worlds
+        td = env.rollout(3, break_when_any_done=False)
+        rewards.append(td["next", "reward"])
+        if weight:
+            count = td["next", "visit_count"]
+            assert td["observation"].shape[-1] == 46  # no patch in the observation: the bonus alone
+    torch.testing.assert_close(rewards[1] - rewards[0], 0.5 / count.sqrt())

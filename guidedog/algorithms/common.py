@@ -19,6 +19,7 @@ from guidedog.envs.transforms import (
     GridDiscretisation,
     GuideDogReward,
     HandlerReward,
+    NoveltyReward,
     ProgressReward,
     VisitMemory,
 )
@@ -48,6 +49,10 @@ class NavigationConfig(RunConfig):
                                   "counts appended to the observation (guidedog.envs.transforms.VisitMemory: "
                                   "where it has been, from drift-free odometry, no map); 0: off", minimum=0,
                                maximum=15)
+    novelty_reward: float = option(0.0, "an episodic exploration bonus: this weight / sqrt(macro-steps ended in "
+                                        "the 0.5 m square the dog stands in this episode) each macro "
+                                        "(guidedog.envs.transforms.NoveltyReward over VisitMemory's counts); 0: off",
+                                   minimum=0)
     reward: str = option("progress", "progress (potential-based shaping) | thesis (the thesis's scheme)",
                          choices=("progress", "thesis"))
     progress_scale: float = option(1.0, "progress reward per metre of geodesic distance gained")
@@ -203,7 +208,8 @@ def observation_transforms(cfg: NavigationConfig) -> list:
     VisitMemory patch after them) and, with ``frame_stack`` N > 1,
     TorchRL's CatFrames over it (the last N side by side, oldest first; reset per sub-env at episode starts)."""
     # with visit_memory its patch is computed first and packed after the configured keys
-    transforms = [VisitMemory(patch=cfg.visit_memory)] if cfg.visit_memory else []
+    remember = cfg.visit_memory or cfg.novelty_reward  # the novelty bonus counts on VisitMemory's grid
+    transforms = [VisitMemory(patch=cfg.visit_memory or 1)] if remember else []
     transforms.append(FlatObservation((*cfg.observation_keys, "visit_memory") if cfg.visit_memory
                                       else cfg.observation_keys))
     if cfg.frame_stack > 1:
@@ -219,7 +225,9 @@ def handler_reward(cfg: NavigationConfig) -> HandlerReward:
 
 def reward_transform(cfg: NavigationConfig, layout):
     """The reward scheme ``cfg.reward`` names, as a transform: the progress shaping with its weights, or the
-    thesis's scheme scaled to ``layout``; followed by the clearance term when ``cfg.clearance_reward`` is not 0."""
+    thesis's scheme scaled to ``layout``; followed by the clearance term when ``cfg.clearance_reward`` is not 0 and
+    the novelty bonus when ``cfg.novelty_reward`` is (it reads VisitMemory's count: observation_transforms adds
+    that transform)."""
     if cfg.reward == "progress":
         scheme = ProgressReward(k=cfg.progress_scale, step_cost=cfg.step_cost, collision=cfg.collision_reward,
                                 fall=cfg.fall_reward, goal=cfg.goal_reward)
@@ -227,9 +235,11 @@ def reward_transform(cfg: NavigationConfig, layout):
         scheme = GuideDogReward.from_layout(layout)
     else:
         raise ValueError(f"reward must be 'progress' or 'thesis', got {cfg.reward!r}")
-    if not cfg.clearance_reward:
-        return scheme  # the world of every run before the term existed, transform for transform
-    return Compose(scheme, ClearanceReward(cfg.clearance_reward, cfg.clearance_margin))
+    terms = ([ClearanceReward(cfg.clearance_reward, cfg.clearance_margin)] if cfg.clearance_reward else []) + (
+        [NoveltyReward(cfg.novelty_reward)] if cfg.novelty_reward else [])
+    if not terms:
+        return scheme  # the world of every run before the terms existed, transform for transform
+    return Compose(scheme, *terms)
 
 
 def curriculum_probability(cfg: NavigationConfig, frames: int) -> float:

@@ -20,8 +20,14 @@ Reward transforms overwrite "reward" by default, so put :class:`EpisodeStatistic
 from guidedog.envs.transforms.grid import GridDiscretisation
 from guidedog.envs.transforms.memory import VisitMemory
 from guidedog.envs.transforms.observation import FlatObservation
-from guidedog.envs.transforms.rewards import ClearanceReward, GuideDogReward, HandlerReward, ProgressReward
+from guidedog.envs.transforms.rewards import (
+    ClearanceReward,
+    GuideDogReward,
+    HandlerReward,
+    NoveltyReward,
+    ProgressReward,
+)
 from guidedog.envs.transforms.statistics import EpisodeStatistics
 
 __all__ = ["ClearanceReward", "EpisodeStatistics", "FlatObservation", "GridDiscretisation", "GuideDogReward",
-           "HandlerReward", "ProgressReward", "VisitMemory"]
+           "HandlerReward", "NoveltyReward", "ProgressReward", "VisitMemory"]

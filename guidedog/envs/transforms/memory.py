@@ -24,7 +24,8 @@ class VisitMemory(Transform):
     """``out_key`` = the ``patch x patch`` visit counts around the robot (flattened, row by row from ahead to
     behind, left to right), each ``min(count, cap) / cap``; a count is the macro-steps the robot ended in that
     ``cell``-metre square of its episode's grid (``size x size`` squares centred on the episode's start, so
-    ``size * cell`` metres across; outside it: 0).
+    ``size * cell`` metres across; outside it: 0). ``count_key``: the count of the square it stands in (0 off
+    the grid), for :class:`~guidedog.envs.transforms.NoveltyReward`.
 
     The counts and the start (``state_key``, ``origin_key``) live in the tensordict, registered as state (the
     pattern of :class:`~guidedog.envs.transforms.EpisodeStatistics`): partial resets, collectors and checkpoints
@@ -35,7 +36,8 @@ class VisitMemory(Transform):
     def __init__(self, patch: int = 7, cell: float = 0.5, size: int = 48, cap: int = 8, *,
                  gps_key: NestedKey = "gps", heading_key: NestedKey = "heading",
                  out_key: NestedKey = "visit_memory", state_key: NestedKey = "visit_counts",
-                 origin_key: NestedKey = "visit_origin", reset_key: NestedKey = "_reset"):
+                 origin_key: NestedKey = "visit_origin", count_key: NestedKey = "visit_count",
+                 reset_key: NestedKey = "_reset"):
         if patch < 1 or patch % 2 == 0:
             raise ValueError(f"patch must be an odd number of cells >= 1, got {patch}")
         if size < patch:
@@ -44,10 +46,11 @@ class VisitMemory(Transform):
             raise ValueError(f"cap must be in [1, 255] (counts are uint8), got {cap}")
         if check_distance("cell", cell) == 0:
             raise ValueError("cell must be > 0 metres")
-        super().__init__(in_keys=[gps_key, heading_key], out_keys=[out_key, state_key, origin_key])
+        super().__init__(in_keys=[gps_key, heading_key], out_keys=[out_key, state_key, origin_key, count_key])
         self.patch, self.cell, self.size, self.cap = int(patch), float(cell), int(size), int(cap)
         self.gps_key, self.heading_key = gps_key, heading_key
         self.out_key, self.state_key, self.origin_key, self.reset_key = out_key, state_key, origin_key, reset_key
+        self.count_key = count_key
         half = self.patch // 2
         ahead, left = torch.meshgrid(torch.arange(half, -half - 1, -1.0), torch.arange(half, -half - 1, -1.0),
                                      indexing="ij")  # row 0 is furthest ahead, column 0 furthest left
@@ -88,6 +91,9 @@ class VisitMemory(Transform):
         td.set(self.state_key, counts.reshape(*batch, -1))
         td.set(self.origin_key, origin.reshape(*batch, 2))
         td.set(self.out_key, self._patch(counts, xy, heading, origin).reshape(*batch, -1))
+        index, inside = self._index(xy, origin)
+        here = torch.gather(counts, 1, index[:, None]).float() * inside[:, None]
+        td.set(self.count_key, here.reshape(*batch, 1))
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -124,6 +130,7 @@ class VisitMemory(Transform):
                                                  dtype=torch.float32, device=device)
         for key, spec in self._specs(batch, device).items():
             observation_spec[key] = spec
+        observation_spec[self.count_key] = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=device)
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:

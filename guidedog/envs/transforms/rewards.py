@@ -285,3 +285,25 @@ class ClearanceReward(_AddedReward):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(weight={self.weight}, margin={self.margin})"
+
+
+class NoveltyReward(_AddedReward):
+    """``weight / sqrt(count)`` added to the reward already in ``out_key``, ``count`` the macro-steps the robot has
+    ended this episode in the square it stands in (:class:`~guidedog.envs.transforms.VisitMemory`'s
+    "visit_count", put that transform before this one); nothing off the memory's grid. An episodic count-based
+    exploration bonus (the count-based bonus of Strehl and Littman 2008, reset every episode as in Badia et al.
+    2020's "Never give up"): a lost dog is paid for going where it has not been this episode, not for turning
+    where it stands. Off unless given a weight (issue 15's ``map_free`` dog)."""
+
+    def __init__(self, weight: float = 0.0, *, count_key: NestedKey = "visit_count", out_key: NestedKey = "reward"):
+        super().__init__(in_keys=[count_key], out_keys=[out_key])
+        self.weight = check_finite("weight", weight)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        count = require(next_tensordict, self.in_keys[0], self, "next tensordict (put VisitMemory before it)")
+        count = count.to(torch.float64).reshape(next_tensordict.batch_size)
+        return self._add(next_tensordict, torch.where(count > 0, self.weight / count.clamp(min=1).sqrt(),
+                                                      torch.zeros_like(count)))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(weight={self.weight})"
