@@ -12,7 +12,7 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import SoftUpdate
 
-from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.common import linear, observation_transforms, reward_transform
 from guidedog.algorithms.hybrid_q import LOCAL_OBSERVATION, HybridQConfig, grid_of, local_keys
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.q import grid_state
@@ -30,7 +30,7 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     local = [FlatObservation(local_keys(cfg), out_key=LOCAL_OBSERVATION)] if cfg.residual_inputs == "local" else []
     grid = grid_state(cfg, layout)  # cell, heading bin (and the obstacle-ahead bit with obstacle_range > 0)
-    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), *local, grid,
+    return TransformedEnv(env, Compose(*observation_transforms(cfg), *local, grid,
                                        reward_transform(cfg, layout), EpisodeStatistics()))
 
 

@@ -12,12 +12,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueModule
 
-from guidedog.algorithms.common import linear, reward_transform
+from guidedog.algorithms.common import linear, observation_transforms, reward_transform
 from guidedog.algorithms.parts import OffPolicyParts
 from guidedog.algorithms.q import QConfig, average_rate, grid_state
 from guidedog.collectors.n_step import NStepTransitions
 from guidedog.envs import make_env, resolve_layout
-from guidedog.envs.transforms import EpisodeStatistics, FlatObservation
+from guidedog.envs.transforms import EpisodeStatistics
 from guidedog.errors import one_line_errors
 from guidedog.modules import QTable, QTableAverage
 from guidedog.objectives import TabularQLoss
@@ -31,7 +31,8 @@ def world(cfg, layout, num_envs, seed, curriculum, training=False):
     env = make_env(layout, num_envs=num_envs, seed=seed, **world_options(cfg, curriculum, training))
     grid = grid_state(cfg, layout)  # cell, heading bin (and the obstacle-ahead bit with obstacle_range > 0)
     reward = reward_transform(cfg, layout)  # progress shaping (default) or the thesis's scheme
-    return TransformedEnv(env, Compose(FlatObservation(cfg.observation_keys), grid, reward, EpisodeStatistics()))
+    # the flat observation (with visit_memory / novelty_reward, VisitMemory before it) as every algorithm's
+    return TransformedEnv(env, Compose(*observation_transforms(cfg), grid, reward, EpisodeStatistics()))
 
 
 def main(argv):
