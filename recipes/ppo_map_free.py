@@ -17,9 +17,9 @@ the last million), with three changes:
 And a fourth, since the twenty-eighth session: ``novelty_reward=0.1``, an episodic count-based exploration bonus
 (:class:`~guidedog.envs.transforms.NoveltyReward`): every held-out failure was a lost dog timing out, and paying
 it for squares it has not been to this episode made it explore instead of turning where it stood.
-Held-out, quadruped (100 `heldout_dynamic` mazes), seeds 0-1: 79 / 80% success, 54 / 49% collision-free (without
-the bonus, seeds 0-2: 72 / 60 / 69%, 36 / 35 / 35%; the target is 80% / 60%: collision-free missed;
-docs/generalisation.md). About 25 minutes a run alone on 2 cores.
+Held-out, quadruped (100 `heldout_dynamic` mazes), seeds 0-2: 79 / 80 / 78% success, 54 / 49 / 45%
+collision-free (without the bonus: 72 / 60 / 69%, 36 / 35 / 35%; the target is 80% / 60%: missed;
+docs/generalisation.md). 24-27 minutes a run on 2 cores.
 """
 
 import runpy
@@ -35,7 +35,7 @@ DEFAULTS = dict(
     observation_mode="map_free", recurrent="lstm",
     curriculum_cells="route", curriculum_start=1.0, curriculum_end=0.0, curriculum_frames=2_000_000,
     # an episodic exploration bonus, 0.1 / sqrt(macros ended in this 0.5 m square this episode): held-out on the
-    # quadruped, seeds 0-1, 72 / 60% -> 79 / 80% success, 36 / 35% -> 54 / 49% collision-free (docs/generalisation.md)
+    # quadruped, seeds 0-2, 72 / 60 / 69% -> 79 / 80 / 78% success, 36 / 35 / 35% -> 54 / 49 / 45% collision-free
     novelty_reward=0.1,
 )
 
