@@ -63,15 +63,6 @@ class VisitMemory(Transform):
         ij = ij.clamp(0, self.size - 1)
         return ij[..., 0] * self.size + ij[..., 1], inside
 
-    def _visit(self, counts: torch.Tensor, xy: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
-        index, inside = self._index(xy, origin)
-        rows = torch.arange(counts.shape[0], device=counts.device)
-        current = counts[rows, index]
-        counts = counts.clone()
-        counts[rows, index] = torch.where(inside, torch.clamp(current.long() + 1, max=255), current.long()).to(
-            counts.dtype)
-        return counts
-
     def _patch(self, counts: torch.Tensor, xy: torch.Tensor, heading: torch.Tensor, origin: torch.Tensor):
         cos, sin = heading[:, :1], heading[:, 1:2]
         fx, fy = self._offsets[:, 0].to(xy.device), self._offsets[:, 1].to(xy.device)
@@ -86,34 +77,38 @@ class VisitMemory(Transform):
         heading = as_float32(require(td, self.heading_key, self, where)).reshape(n, 2)
         return xy, heading
 
-    def _write(self, td: TensorDictBase, counts, origin, xy, heading) -> TensorDictBase:
-        batch = td.batch_size
+    def _write(self, td: TensorDictBase, counts, origin, xy, heading, visiting) -> TensorDictBase:
+        """Count the square each robot with ``visiting`` (N,) stands in (once, on the grid), then write the
+        counts, the start, the patch and the present square's count."""
+        batch, rows = td.batch_size, torch.arange(counts.shape[0], device=counts.device)
+        index, inside = self._index(xy, origin)
+        here = counts[rows, index].long() + (inside & visiting).long()
+        counts = counts.clone()
+        counts[rows, index] = here.clamp(max=255).to(counts.dtype)
         td.set(self.state_key, counts.reshape(*batch, -1))
         td.set(self.origin_key, origin.reshape(*batch, 2))
         td.set(self.out_key, self._patch(counts, xy, heading, origin).reshape(*batch, -1))
-        index, inside = self._index(xy, origin)
-        here = torch.gather(counts, 1, index[:, None]).float() * inside[:, None]
-        td.set(self.count_key, here.reshape(*batch, 1))
+        td.set(self.count_key, (counts[rows, index].float() * inside).reshape(*batch, 1))
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         xy, heading = self._read(tensordict_reset, "reset tensordict")
         n = xy.shape[0]
-        fresh = self._visit(torch.zeros(n, self.size * self.size, dtype=torch.uint8, device=xy.device), xy, xy)
-        origin = xy
+        counts = torch.zeros(n, self.size * self.size, dtype=torch.uint8, device=xy.device)
+        origin, fresh = xy, torch.ones(n, dtype=torch.bool, device=xy.device)
         previous = None if tensordict is None else tensordict.get(self.state_key, None)
-        if previous is not None:
-            mask = reset_mask(tensordict, self.reset_key, torch.Size((*tensordict_reset.batch_size, 1))).reshape(n, 1)
-            fresh = torch.where(mask, fresh, previous.reshape(n, -1))
-            origin = torch.where(mask, xy, tensordict.get(self.origin_key).reshape(n, 2).to(xy.dtype))
-        return self._write(tensordict_reset, fresh, origin, xy, heading)
+        if previous is not None:  # only the sub-envs in the "_reset" mask start again
+            fresh = reset_mask(tensordict, self.reset_key, torch.Size((*tensordict_reset.batch_size, 1))).reshape(n)
+            counts = torch.where(fresh[:, None], counts, previous.reshape(n, -1))
+            origin = torch.where(fresh[:, None], xy, tensordict.get(self.origin_key).reshape(n, 2).to(xy.dtype))
+        return self._write(tensordict_reset, counts, origin, xy, heading, fresh)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         xy, heading = self._read(next_tensordict, "next tensordict")
         n = xy.shape[0]
         counts = require(tensordict, self.state_key, self, "pre-step tensordict").reshape(n, -1)
         origin = require(tensordict, self.origin_key, self, "pre-step tensordict").reshape(n, 2).to(xy.dtype)
-        return self._write(next_tensordict, self._visit(counts, xy, origin), origin, xy, heading)
+        return self._write(next_tensordict, counts, origin, xy, heading, torch.ones(n, dtype=torch.bool))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError("VisitMemory accumulates along an episode inside env.step/reset; read the "
