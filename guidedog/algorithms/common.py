@@ -21,6 +21,7 @@ from guidedog.envs.transforms import (
     HandlerReward,
     NoveltyReward,
     ProgressReward,
+    RecentActions,
     VisitMemory,
 )
 
@@ -49,6 +50,10 @@ class NavigationConfig(RunConfig):
                                   "counts appended to the observation (guidedog.envs.transforms.VisitMemory: "
                                   "where it has been, from drift-free odometry, no map); 0: off", minimum=0,
                                maximum=15)
+    recent_actions: int = option(0, "the one-hot macros of the last N steps appended to the observation "
+                                    "(guidedog.envs.transforms.RecentActions: a policy that sees which way it just "
+                                    "turned can tell a cycle of turns from fresh decisions); 0: off", minimum=0,
+                                 maximum=8)
     novelty_reward: float = option(0.0, "an episodic exploration bonus: this weight / sqrt(macro-steps ended in "
                                         "the 0.5 m square the dog stands in this episode) each macro "
                                         "(guidedog.envs.transforms.NoveltyReward over VisitMemory's counts); 0: off",
@@ -205,13 +210,16 @@ def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | Non
 
 def observation_transforms(cfg: NavigationConfig) -> list:
     """The network's "observation": the flat vector of ``cfg.observation_keys`` (with ``visit_memory``, the
-    VisitMemory patch after them) and, with ``frame_stack`` N > 1,
-    TorchRL's CatFrames over it (the last N side by side, oldest first; reset per sub-env at episode starts)."""
-    # with visit_memory its patch is computed first and packed after the configured keys
+    VisitMemory patch after them; with ``recent_actions``, RecentActions' one-hot macros last) and, with
+    ``frame_stack`` N > 1, TorchRL's CatFrames over it (the last N side by side, oldest first; reset per sub-env
+    at episode starts)."""
+    # with visit_memory its patch is computed first and packed after the configured keys, recent_actions' last
     remember = cfg.visit_memory or cfg.novelty_reward  # the novelty bonus counts on VisitMemory's grid
     transforms = [VisitMemory(patch=cfg.visit_memory or 1)] if remember else []
-    transforms.append(FlatObservation((*cfg.observation_keys, "visit_memory") if cfg.visit_memory
-                                      else cfg.observation_keys))
+    if cfg.recent_actions:
+        transforms.append(RecentActions(cfg.recent_actions))
+    extra = ("visit_memory",) * bool(cfg.visit_memory) + ("recent_actions",) * bool(cfg.recent_actions)
+    transforms.append(FlatObservation((*cfg.observation_keys, *extra)))
     if cfg.frame_stack > 1:
         transforms.append(CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["observation"]))
     return transforms
