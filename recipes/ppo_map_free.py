@@ -19,7 +19,9 @@ And a fourth, since the twenty-eighth session: ``novelty_reward=0.1``, an episod
 it for squares it has not been to this episode made it explore instead of turning where it stood.
 Held-out, quadruped (100 `heldout_dynamic` mazes), seeds 0-2: 79 / 80 / 78% success, 54 / 49 / 45%
 collision-free (without the bonus: 72 / 60 / 69%, 36 / 35 / 35%; the target is 80% / 60%: missed;
-docs/generalisation.md). 24-27 minutes a run on 2 cores.
+docs/generalisation.md). And a fifth, since the thirty-second session: ``visit_memory=3``, the bonus's visit counts
+as a 3 x 3 patch in the observation: seeds 0-2 84 / 83 / 89% success, 63 / 47 / 56% collision-free (85.3% /
+55.3%: success met, collision-free still missed). 24-27 minutes a run on 2 cores.
 """
 
 import runpy
@@ -37,6 +39,9 @@ DEFAULTS = dict(
     # an episodic exploration bonus, 0.1 / sqrt(macros ended in this 0.5 m square this episode): held-out on the
     # quadruped, seeds 0-2, 72 / 60 / 69% -> 79 / 80 / 78% success, 36 / 35 / 35% -> 54 / 49 / 45% collision-free
     novelty_reward=0.1,
+    # the bonus's visit counts as a 3 x 3 egocentric patch in the observation: held-out on the quadruped, seeds 0-2,
+    # 79 / 80 / 78% -> 84 / 83 / 89% success, 54 / 49 / 45% -> 63 / 47 / 56% collision-free (docs/generalisation.md)
+    visit_memory=3,
 )
 
 if __name__ == "__main__":
