@@ -1,4 +1,5 @@
-"""Helpers the guide-dog transforms share: key lookup with clear errors, key lists, reset masks, precision."""
+"""Helpers the guide-dog transforms share: key lookup with clear errors, key lists, reset masks, state specs,
+precision."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
 
@@ -49,6 +51,19 @@ def reset_mask(tensordict: TensorDictBase | None, reset_key: NestedKey, shape: t
     if mask is None:
         return torch.ones(shape, dtype=torch.bool)
     return mask.reshape(*shape[:-1], -1).any(-1, keepdim=True)
+
+
+def register_state(input_spec: Composite, specs: dict) -> Composite:
+    """``input_spec`` with ``specs`` added to its "full_state_spec" (made if missing): a transform whose output
+    is also its state across steps registers it so (the RewardSum pattern), and reset, batched envs and collectors
+    carry it."""
+    state_spec = input_spec.get("full_state_spec", None)
+    if state_spec is None:
+        state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+    for key, spec in specs.items():
+        state_spec[key] = spec
+    input_spec["full_state_spec"] = state_spec
+    return input_spec
 
 
 def as_float32(value: torch.Tensor) -> torch.Tensor:

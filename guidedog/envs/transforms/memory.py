@@ -17,7 +17,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from guidedog.envs.transforms._common import as_float32, check_distance, require, reset_mask
+from guidedog.envs.transforms._common import as_float32, check_distance, register_state, require, reset_mask
 
 
 class VisitMemory(Transform):
@@ -129,13 +129,7 @@ class VisitMemory(Transform):
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
-        state_spec = input_spec.get("full_state_spec", None)
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
-        for key, spec in self._specs(input_spec.shape, input_spec.device).items():
-            state_spec[key] = spec
-        input_spec["full_state_spec"] = state_spec
-        return input_spec
+        return register_state(input_spec, self._specs(input_spec.shape, input_spec.device))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(patch={self.patch}, cell={self.cell}, size={self.size}, cap={self.cap})"

@@ -15,7 +15,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
-from guidedog.envs.transforms._common import require, reset_mask
+from guidedog.envs.transforms._common import register_state, require, reset_mask
 
 
 class RecentActions(Transform):
@@ -95,12 +95,7 @@ class RecentActions(Transform):
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
-        state_spec = input_spec.get("full_state_spec", None)
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
-        state_spec[self.out_key] = self._spec(input_spec.shape, input_spec.device)
-        input_spec["full_state_spec"] = state_spec
-        return input_spec
+        return register_state(input_spec, {self.out_key: self._spec(input_spec.shape, input_spec.device)})
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(steps={self.steps}, num_actions={self._num_actions})"

@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from guidedog.envs.transforms._common import as_float32, require, reset_mask
+from guidedog.envs.transforms._common import as_float32, register_state, require, reset_mask
 
 __all__ = ["EpisodeStatistics"]
 
@@ -176,12 +176,7 @@ class EpisodeStatistics(Transform):
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         # Registered as state too (the RewardSum pattern), so reset and batched envs carry the counters.
-        state_spec = input_spec.get("full_state_spec", None)
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
-        state_spec[self.prefix] = self._stat_specs(input_spec.shape, input_spec.device)
-        input_spec["full_state_spec"] = state_spec
-        return input_spec
+        return register_state(input_spec, {self.prefix: self._stat_specs(input_spec.shape, input_spec.device)})
 
     def __repr__(self) -> str:
         handler = ", handler=True" if self.handler else ""
