@@ -2,11 +2,9 @@
 
 import pytest
 import torch
+from ppo_world import ppo_rollout  # tests/ppo_world.py
 from tensordict import TensorDict
-from torchrl.envs import Compose, TransformedEnv
 
-from guidedog.algorithms import get_algorithm
-from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import RecentActions
 
 
@@ -36,16 +34,10 @@ def test_a_partial_reset_clears_only_its_sub_env():
 
 
 def test_the_config_key_appends_the_macros_the_policy_chose_to_its_observation():
-    ppo = get_algorithm("ppo")
-    plain, remembering = (ppo.default_config(observation_mode="map_free", recent_actions=k) for k in (0, 2))
-    sizes = []
-    for cfg in (plain, remembering):
-        env = TransformedEnv(make_env("simple", num_envs=2, seed=0, body="fast"),
-                             Compose(*ppo.transforms(cfg, resolve_layout("simple"))))
-        td = env.rollout(4, break_when_any_done=False)
-        sizes.append(td["observation"].shape[-1])
+    _, plain = ppo_rollout(4, recent_actions=0)
+    env, td = ppo_rollout(4, recent_actions=2)
     a = env.action_spec.space.n  # read from the env: the transform was given no num_actions
-    assert sizes[1] == sizes[0] + 2 * a
+    assert td["observation"].shape[-1] == plain["observation"].shape[-1] + 2 * a
     seen = td["next", "recent_actions"]
     one_hot = torch.nn.functional.one_hot(td["action"], a).float()
     torch.testing.assert_close(seen[:, :, :a], one_hot)  # the newest is the macro just taken

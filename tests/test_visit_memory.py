@@ -2,12 +2,11 @@
 
 import pytest
 import torch
+from ppo_world import ppo_rollout  # tests/ppo_world.py
 from tensordict import TensorDict
-from torchrl.envs import Compose, TransformedEnv
 
 from guidedog.algorithms import get_algorithm
 from guidedog.config import ConfigError
-from guidedog.envs import make_env, resolve_layout
 from guidedog.envs.transforms import VisitMemory
 
 EAST, WEST = [1.0, 0.0], [-1.0, 0.0]
@@ -53,20 +52,14 @@ def test_off_the_grid_reads_as_unvisited_and_counts_nothing():
 
 
 def test_the_config_key_appends_the_patch_to_the_observation_in_the_batched_world():
-    ppo = get_algorithm("ppo")
-    plain, remembering = (ppo.default_config(observation_mode="map_free", visit_memory=k) for k in (0, 5))
-    sizes = []
-    for cfg in (plain, remembering):
-        env = TransformedEnv(make_env("simple", num_envs=2, seed=0, body="fast"),
-                             Compose(*ppo.transforms(cfg, resolve_layout("simple"))))
-        td = env.rollout(3, break_when_any_done=False)
-        sizes.append(td["observation"].shape[-1])
-    assert sizes[1] == sizes[0] + 25
+    _, plain = ppo_rollout(3, visit_memory=0)
+    _, td = ppo_rollout(3, visit_memory=5)
+    assert td["observation"].shape[-1] == plain["observation"].shape[-1] + 25
     torch.testing.assert_close(td["observation"][..., -25:], td["visit_memory"])
     # the reset and each step count once, per sub-env
     assert td["next", "visit_counts"].sum(-1).tolist() == [[2, 3, 4], [2, 3, 4]]
     with pytest.raises(ConfigError, match="'visit_memory'.*odd"):
-        ppo.default_config(visit_memory=4)
+        get_algorithm("ppo").default_config(visit_memory=4)
 
 
 def test_the_novelty_bonus_pays_less_for_each_return_to_a_square():
@@ -79,14 +72,10 @@ def test_the_novelty_bonus_pays_less_for_each_return_to_a_square():
 
 
 def test_the_config_key_adds_the_bonus_to_the_worlds_reward():
-    ppo = get_algorithm("ppo")
     rewards = []
     for weight in (0.0, 0.5):
-        cfg = ppo.default_config(observation_mode="map_free", novelty_reward=weight)
-        env = TransformedEnv(make_env("simple", num_envs=2, seed=0, body="fast"),
-                             Compose(*ppo.transforms(cfg, resolve_layout("simple"))))
         torch.manual_seed(0)  # the same random macros in both worlds
-        td = env.rollout(3, break_when_any_done=False)
+        _, td = ppo_rollout(3, novelty_reward=weight)
         rewards.append(td["next", "reward"])
         if weight:
             count = td["next", "visit_count"]
