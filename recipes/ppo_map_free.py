@@ -21,7 +21,7 @@ Held-out, quadruped (100 `heldout_dynamic` mazes), seeds 0-2: 79 / 80 / 78% succ
 collision-free (without the bonus: 72 / 60 / 69%, 36 / 35 / 35%; the target is 80% / 60%: missed;
 docs/generalisation.md). And a fifth, since the thirty-second session: ``visit_memory=3``, the bonus's visit counts
 as a 3 x 3 patch in the observation: seeds 0-2 84 / 83 / 89% success, 63 / 47 / 56% collision-free (85.3% /
-55.3%: success met, collision-free still missed). 24-27 minutes a run on 2 cores.
+55.3%: success met, collision-free still missed). About 27 minutes a run alone on 2 cores (1598 and 1643 s).
 """
 
 import runpy
