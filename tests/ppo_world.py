@@ -1,5 +1,5 @@
 """The batched world through PPO's own transforms for a config, for the tests of the keys that add to the
-network's observation (``visit_memory``, ``recent_actions``)."""
+network's observation (``visit_memory``, ``recent_actions``, ``lidar_proximity``)."""
 
 from torchrl.envs import Compose, TransformedEnv
 

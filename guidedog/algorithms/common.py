@@ -19,6 +19,7 @@ from guidedog.envs.transforms import (
     GridDiscretisation,
     GuideDogReward,
     HandlerReward,
+    LidarProximity,
     NoveltyReward,
     ProgressReward,
     RecentActions,
@@ -54,6 +55,10 @@ class NavigationConfig(RunConfig):
                                     "(guidedog.envs.transforms.RecentActions: a policy that sees which way it just "
                                     "turned can tell a cycle of turns from fresh decisions); 0: off", minimum=0,
                                  maximum=8)
+    lidar_proximity: float = option(0.0, "the LiDAR's near field as its own input: per beam 1 - range / this many "
+                                         "metres, clipped to [0, 1], appended to the observation "
+                                         "(guidedog.envs.transforms.LidarProximity: the last centimetres before a "
+                                         "wall resolved 4 m / this times finer than the ranges); 0: off", minimum=0)
     novelty_reward: float = option(0.0, "an episodic exploration bonus: this weight / sqrt(macro-steps ended in "
                                         "the 0.5 m square the dog stands in this episode) each macro "
                                         "(guidedog.envs.transforms.NoveltyReward over VisitMemory's counts); 0: off",
@@ -209,8 +214,9 @@ def env_transforms(cfg: NavigationConfig, layout, grid: GridDiscretisation | Non
 
 
 def observation_transforms(cfg: NavigationConfig) -> list:
-    """The network's "observation": the flat vector of ``cfg.observation_keys`` (with ``visit_memory``, the
-    VisitMemory patch after them; with ``recent_actions``, RecentActions' one-hot macros last) and, with
+    """The network's "observation": the flat vector of ``cfg.observation_keys`` (with ``lidar_proximity``,
+    LidarProximity's near field after them; with ``visit_memory``, the VisitMemory patch next; with
+    ``recent_actions``, RecentActions' one-hot macros last) and, with
     ``frame_stack`` N > 1, TorchRL's CatFrames over it (the last N side by side, oldest first; reset per sub-env
     at episode starts)."""
     # with visit_memory its patch is computed first and packed after the configured keys, recent_actions' last
@@ -218,7 +224,10 @@ def observation_transforms(cfg: NavigationConfig) -> list:
     transforms = [VisitMemory(patch=cfg.visit_memory or 1)] if remember else []
     if cfg.recent_actions:
         transforms.append(RecentActions(cfg.recent_actions))
-    extra = ("visit_memory",) * bool(cfg.visit_memory) + ("recent_actions",) * bool(cfg.recent_actions)
+    if cfg.lidar_proximity:
+        transforms.append(LidarProximity(cfg.lidar_proximity))
+    extra = (("lidar_proximity",) * bool(cfg.lidar_proximity) + ("visit_memory",) * bool(cfg.visit_memory)
+             + ("recent_actions",) * bool(cfg.recent_actions))
     transforms.append(FlatObservation((*cfg.observation_keys, *extra)))
     if cfg.frame_stack > 1:
         transforms.append(CatFrames(N=cfg.frame_stack, dim=-1, in_keys=["observation"]))

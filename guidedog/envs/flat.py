@@ -44,7 +44,8 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
     outside the thesis's observation: accelerometer (m/s^2, gravity ~ 1 after scaling) and geodesic_distance
     (metres along the grid; privileged, it needs the maze's map); route_hint (a unit vector in the robot's frame,
     from the maze's map); the handler's keys (metres, m/s, metres of stretch, bools: all of order 1); visit_memory
-    (the VisitMemory transform's counts, already in [0, 1]); recent_actions (RecentActions' one-hot macros).
+    (the VisitMemory transform's counts, already in [0, 1]); recent_actions (RecentActions' one-hot macros);
+    lidar_proximity (LidarProximity's near field, in [0, 1]).
     """
     if not max_range > 0:
         raise ValueError(f"max_range must be > 0, got {max_range}")
@@ -68,6 +69,7 @@ def observation_scales(max_range: float = LidarConfig().max_range) -> dict[str, 
         "near_miss": 1.0,
         "visit_memory": 1.0,
         "recent_actions": 1.0,
+        "lidar_proximity": 1.0,
     }
 
 

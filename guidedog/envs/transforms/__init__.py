@@ -1,6 +1,6 @@
 """TorchRL transforms for the guide-dog world, one concept per module: the flat observation (observation), the
 grid state (grid), the two reward schemes (rewards), episode statistics (statistics), a memory of the places
-visited (memory) and of the macros chosen last (recent_actions).
+visited (memory) and of the macros chosen last (recent_actions), the LiDAR's near field (proximity).
 
 They read only TensorDict keys (no env internals), so they work on any env that provides the keys they name
 ("gps", "heading", "geodesic_distance", "lidar", the bool events "collision", "fell", "reached_goal",
@@ -20,6 +20,7 @@ Reward transforms overwrite "reward" by default, so put :class:`EpisodeStatistic
 from guidedog.envs.transforms.grid import GridDiscretisation
 from guidedog.envs.transforms.memory import VisitMemory
 from guidedog.envs.transforms.observation import FlatObservation
+from guidedog.envs.transforms.proximity import LidarProximity
 from guidedog.envs.transforms.recent_actions import RecentActions
 from guidedog.envs.transforms.rewards import (
     ClearanceReward,
@@ -31,4 +32,4 @@ from guidedog.envs.transforms.rewards import (
 from guidedog.envs.transforms.statistics import EpisodeStatistics
 
 __all__ = ["ClearanceReward", "EpisodeStatistics", "FlatObservation", "GridDiscretisation", "GuideDogReward",
-           "HandlerReward", "NoveltyReward", "ProgressReward", "RecentActions", "VisitMemory"]
+           "HandlerReward", "LidarProximity", "NoveltyReward", "ProgressReward", "RecentActions", "VisitMemory"]
