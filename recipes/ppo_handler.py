@@ -16,9 +16,11 @@ anything; training episodes end at the handler's first collision (``end_on``); t
 turns while it walks, so its handler follows a curve instead of being swung round an on-the-spot turn); the
 handler's clearance observed; a bigger learner than ppo_dynamic's for 2.4M macro-steps on the fast body (128
 sub-envs, 8192-frame batches, 8 epochs of 1024-frame minibatches), its final policy the mean of the weights of
-the second half (``average_from``), every evaluation on the quadruped. Everything else is ppo_dynamic's (progress
-shaping, the free-cell start curriculum). The warm-up (the second command above) is ppo_dynamic's learner for
-600k frames with the handler in tow: it learns the maze, the fine-tune learns to mind the handler.
+the second half (``average_from``), every evaluation on the quadruped; the LiDAR's near field as its own input
+(``lidar_proximity=1.0``: the dog sees the last metre before a wall on a steep scale). Everything else is
+ppo_dynamic's (progress shaping, the free-cell start curriculum). The warm-up (the second command above) is
+ppo_dynamic's learner for 600k frames with the handler in tow: it learns the maze, the fine-tune learns to mind
+the handler.
 
 Why two stages: from scratch, the handler's penalties stop the dog before it learns to walk. A random dog jams
 its handler against walls ~150 macros an episode, and standing still is the only safe thing (measured on the
@@ -58,7 +60,10 @@ DEFAULTS = dict(algorithm="ppo", layout="dynamic", handler=True, handler_collisi
                 # the bigger learner for 4x the frames, last.pt the mean of the second half's weights: team success
                 # 85% -> 89.7% over 3 seeds (docs/handler.md); evaluations (on the quadruped) every 200k frames
                 num_envs=128, frames_per_batch=8192, epochs=8, minibatch_size=1024, total_frames=2_400_000,
-                average_from=1_200_000, eval_every=200_000)
+                average_from=1_200_000, eval_every=200_000,
+                # the LiDAR's near field (1 - range / 1 m, clipped) as its own input, in both stages: team success
+                # 89.1% -> 92.1% over 3 seeds, 300 episodes each (docs/handler.md)
+                lidar_proximity=1.0)
 
 
 def world(cfg, layout, num_envs, seed, curriculum, training=False):
