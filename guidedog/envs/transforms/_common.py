@@ -25,6 +25,14 @@ def require(td: TensorDictBase, key: NestedKey, owner: Transform, where: str) ->
     return value
 
 
+def require_spec(observation_spec: Composite, key: NestedKey, owner: Transform) -> None:
+    """A KeyError that names the transform, the key and the keys the observation spec has, if ``key`` is not one."""
+    present = observation_spec.keys(True, True)
+    if key not in present:
+        raise KeyError(f"{type(owner).__name__} needs {key!r} in the observation spec; it has "
+                       f"{sorted(str(k) for k in present)}")
+
+
 def as_keys(keys: NestedKey | Sequence[NestedKey]) -> list[NestedKey]:
     """TorchRL's convention: a str or a tuple is one (nested) key, a list is several."""
     return [keys] if isinstance(keys, str | tuple) else list(keys)

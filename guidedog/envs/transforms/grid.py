@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 
 from guidedog.envs.layout import Layout
-from guidedog.envs.transforms._common import DerivedObservation, as_float32, check_distance, require
+from guidedog.envs.transforms._common import DerivedObservation, as_float32, check_distance, require, require_spec
 
 __all__ = ["GridDiscretisation"]
 
@@ -163,11 +163,7 @@ class GridDiscretisation(DerivedObservation):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for key in self.in_keys:
-            if key not in observation_spec.keys(True, True):
-                raise KeyError(
-                    f"GridDiscretisation needs {key!r} in the observation spec; it has "
-                    f"{sorted(str(k) for k in observation_spec.keys(True, True))}"
-                )
+            require_spec(observation_spec, key, self)
         batch, device = observation_spec.shape, observation_spec.device
         rows, cols = self.shape
         cell_key, bin_key, state_key = self.out_keys[:3]

@@ -11,7 +11,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 
 from guidedog.envs.flat import DEFAULT_OBSERVATION_KEYS, pack_observation, resolve_scales
 from guidedog.envs.lidar import LidarConfig
-from guidedog.envs.transforms._common import DerivedObservation, require
+from guidedog.envs.transforms._common import DerivedObservation, require, require_spec
 
 __all__ = ["FlatObservation"]
 
@@ -73,12 +73,9 @@ class FlatObservation(DerivedObservation):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape
-        present = observation_spec.keys(True, True)
         size = 0
         for key in self.keys:
-            if key not in present:
-                raise KeyError(f"FlatObservation needs {key!r} in the observation spec; it has "
-                               f"{sorted(str(k) for k in present)}")
+            require_spec(observation_spec, key, self)
             spec = observation_spec[key]
             feature_shape = spec.shape[len(batch):]
             if len(feature_shape) != 1:

@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite
 
-from guidedog.envs.transforms._common import DerivedObservation, check_finite, require
+from guidedog.envs.transforms._common import DerivedObservation, check_finite, require, require_spec
 
 
 class LidarProximity(DerivedObservation):
@@ -37,9 +37,7 @@ class LidarProximity(DerivedObservation):
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        if self.in_key not in observation_spec.keys(True, True):
-            raise KeyError(f"LidarProximity needs {self.in_key!r} in the observation spec; it has "
-                           f"{sorted(str(k) for k in observation_spec.keys(True, True))}")
+        require_spec(observation_spec, self.in_key, self)
         spec = observation_spec[self.in_key]
         observation_spec[self.out_key] = Bounded(0.0, 1.0, shape=spec.shape, dtype=torch.float32,
                                                  device=observation_spec.device)
