@@ -54,6 +54,10 @@ class OnPolicyParts:
     share: the loss then holds only the heads, which read the trunk's output, so the trunk runs forward and
     backward once per gradient step instead of once for the actor and once for the critic (the same gradients).
     The optimiser must hold the trunk's parameters too; the loss does not.
+
+    ``minibatch_keys``: the entries a minibatch update reads (the trunk's and the loss's inputs, the advantages);
+    the updater keeps only those after computing the advantages, so each minibatch gathers a dozen entries
+    instead of every one the env and its transforms wrote (None: all of them).
     """
 
     policy: nn.Module
@@ -70,3 +74,4 @@ class OnPolicyParts:
     extra_state: dict = field(default_factory=dict)
     recurrent: bool = False
     trunk: nn.Module | None = None
+    minibatch_keys: tuple | None = None

@@ -138,8 +138,15 @@ def build(cfg: PPOConfig, env) -> OnPolicyParts:
         policy=actor, greedy=actor, loss=loss, advantage=advantage, modules={"actor_critic": model},
         optimizer=optimizer, frames_per_batch=cfg.frames_per_batch, epochs=cfg.epochs,
         minibatch_size=cfg.minibatch_size, grad_clip=cfg.max_grad_norm, schedules=schedules,
-        recurrent=bool(cfg.recurrent), trunk=trunk,
+        recurrent=bool(cfg.recurrent), trunk=trunk, minibatch_keys=_minibatch_keys(trunk, loss),
     )
+
+
+def _minibatch_keys(trunk, loss: ClipPPOLoss) -> tuple:
+    """What a minibatch step reads: the trunk's inputs, the loss's, and the keys it reads GAE's output from."""
+    keys = [*trunk.in_keys, *loss.in_keys]
+    keys += [getattr(loss.tensor_keys, name) for name in loss.tensor_keys.__dataclass_fields__]
+    return tuple(dict.fromkeys(keys))
 
 
 register(Algorithm("ppo", PPOConfig, build, transforms, "on_policy", "PPO with GAE on a shared actor-critic"))

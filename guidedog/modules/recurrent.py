@@ -2,7 +2,9 @@
 
 Why: a ``map_free`` agent (issue 15) sees LiDAR, the egocentric goal vector and its own motion, never where it is;
 a memory of what it passed lets it tell two corridors that look alike apart. The LSTM is TorchRL's
-:class:`~torchrl.modules.LSTMModule`, so the env carries its state: :func:`recurrent_transforms` gives the env an
+:class:`~torchrl.modules.LSTMModule` (as :class:`~guidedog.modules.sequence_lstm.SequenceLSTMModule`, which runs
+it over the update's rows faster and to the same result), so the env carries its state:
+:func:`recurrent_transforms` gives the env an
 :class:`~torchrl.envs.InitTracker` (``"is_init"``, true on an episode's first step, where the module zeroes the
 state) and a :class:`~torchrl.envs.TensorDictPrimer` for the state keys (zeros at every reset, carried from step to
 step through ``("next", key)``). Collection runs it one step at a time; the update runs it over whole
@@ -31,6 +33,7 @@ from guidedog.modules.networks import (
     shared_trunk,
     with_heads,
 )
+from guidedog.modules.sequence_lstm import SequenceLSTMModule
 
 __all__ = ["LSTM_HIDDEN", "RECURRENT_KEYS", "lstm_of", "make_recurrent_actor_critic", "recurrent_transforms"]
 
@@ -79,7 +82,7 @@ def make_recurrent_actor_critic(
     obs_size, num_actions = _sizes(observation_size, in_key, num_actions)
     trunk, trunk_size = shared_trunk(obs_size, shared, activation)
     h, c = keys
-    lstm = LSTMModule(input_size=trunk_size, hidden_size=hidden_size, in_keys=["embedding", h, c],
+    lstm = SequenceLSTMModule(input_size=trunk_size, hidden_size=hidden_size, in_keys=["embedding", h, c],
                       out_keys=[hidden_key, ("next", h), ("next", c)])
     common = TensorDictSequential(TensorDictModule(trunk, in_keys=[in_key], out_keys=["embedding"]), lstm)
 

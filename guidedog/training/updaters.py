@@ -35,6 +35,11 @@ def _apply(optimizer: torch.optim.Optimizer, total: torch.Tensor, grad_clip: flo
     return True
 
 
+def _needed(batch, parts: OnPolicyParts):
+    """``batch`` with only the entries a minibatch step reads (all of them when the parts do not say)."""
+    return batch if parts.minibatch_keys is None else batch.select(*parts.minibatch_keys, strict=False)
+
+
 class OnPolicyUpdater:
     """Advantages (GAE) on the fresh batch, then ``epochs`` passes of shuffled minibatch updates."""
 
@@ -56,7 +61,7 @@ class OnPolicyUpdater:
         parts = self.parts
         with torch.no_grad():
             parts.advantage(batch)
-        flat = batch.reshape(-1)
+        flat = _needed(batch, parts).reshape(-1)
         sums: dict[str, float] = {}
         count = 0
         for _ in range(parts.epochs):
@@ -113,7 +118,7 @@ class RecurrentOnPolicyUpdater(OnPolicyUpdater):
         with set_recurrent_mode(True):
             with torch.no_grad():
                 parts.advantage(batch)
-            rows = batch.reshape(-1, steps)
+            rows = _needed(batch, parts).reshape(-1, steps)
             per_minibatch = max(1, parts.minibatch_size // steps)
             sums: dict[str, float] = {}
             count = 0
