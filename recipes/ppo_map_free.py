@@ -21,7 +21,11 @@ Held-out, quadruped (100 `heldout_dynamic` mazes), seeds 0-2: 79 / 80 / 78% succ
 collision-free (without the bonus: 72 / 60 / 69%, 36 / 35 / 35%; the target is 80% / 60%: missed;
 docs/generalisation.md). And a fifth, since the thirty-second session: ``visit_memory=3``, the bonus's visit counts
 as a 3 x 3 patch in the observation: seeds 0-2 84 / 83 / 89% success, 63 / 47 / 56% collision-free (85.3% /
-55.3%: success met, collision-free still missed). About 27 minutes a run alone on 2 cores (1598 and 1643 s).
+55.3%: success met, collision-free still missed). And a sixth, since the thirty-fifth session:
+``lidar_proximity=1.0``, the LiDAR's near field (``1 - range / 1 m`` per beam) as its own input
+(:class:`~guidedog.envs.transforms.LidarProximity`): seeds 0-2 85 / 93 / 72% success, 79 / 82 / 61% collision-free
+(83.3% / 74.0%: both targets met as a mean of 3 seeds), 1528, 1480 and 1454 s a run alone on 2 cores, the LSTM
+run by :class:`~guidedog.modules.sequence_lstm.SequenceLSTMModule` (docs/generalisation.md).
 """
 
 import runpy
@@ -42,6 +46,9 @@ DEFAULTS = dict(
     # the bonus's visit counts as a 3 x 3 egocentric patch in the observation: held-out on the quadruped, seeds 0-2,
     # 79 / 80 / 78% -> 84 / 83 / 89% success, 54 / 49 / 45% -> 63 / 47 / 56% collision-free (docs/generalisation.md)
     visit_memory=3,
+    # the LiDAR's near field as its own input: held-out on the quadruped, seeds 0-2, 84 / 83 / 89% -> 85 / 93 / 72%
+    # success, 63 / 47 / 56% -> 79 / 82 / 61% collision-free (the rule set before the runs: docs/generalisation.md)
+    lidar_proximity=1.0,
 )
 
 if __name__ == "__main__":
