@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import runpy
 import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
+from ppo_update import recipe_defaults  # noqa: E402  (benchmarks/ppo_update.py, this script's folder)
 from torchrl.modules import LSTMModule  # noqa: E402
 
 from guidedog.algorithms import get_algorithm  # noqa: E402
@@ -47,8 +47,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     torch.manual_seed(0)
     algo = get_algorithm("ppo")
-    defaults = dict(runpy.run_path(args.recipe).get("DEFAULTS", {}))
-    cfg = apply_overrides(algo.config_cls(**defaults), dict(s.split("=", 1) for s in args.set))
+    cfg = apply_overrides(algo.config_cls(**recipe_defaults(args.recipe)), dict(s.split("=", 1) for s in args.set))
     torch.set_num_threads(max(1, cfg.update_threads))
     env = build_env(cfg, algo, resolve_layout(cfg.layout), cfg.num_envs, cfg.seed, curriculum=False, training=True)
     parts = algo.build(cfg, env)

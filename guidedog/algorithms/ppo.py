@@ -119,7 +119,7 @@ def _model(cfg: PPOConfig, env):
 def build(cfg: PPOConfig, env) -> OnPolicyParts:
     model = _model(cfg, env)
     actor, critic = model.get_policy_operator(), model.get_value_operator()
-    if cfg.recurrent:  # no vmap (the LSTM splits sequences at episode starts), is_init copied onto "next"
+    if cfg.recurrent:  # no vmap (where the LSTM restarts depends on is_init's values), is_init copied onto "next"
         advantage = GAE.for_recurrent(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     else:
         advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
